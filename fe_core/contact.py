@@ -60,17 +60,46 @@ class ContactParams:
     friction_coefficient     Coulomb μ (paper: 0.3)
     tangential_penalty_ratio ε_T / ε_N (0.1 converged in the prototypes; 1 did not)
     penetration_tol_m        AL passes stop when every node penetrates less than this
+    onset_m                  c0 > 0: the compliant-layer law with a C¹ onset (below); 0: the
+                             AL penalty law max(0, λ − ε_N g)
+    slip_regularisation_m    δ > 0: regularised Coulomb friction (below) instead of the
+                             stick/slip return map
+
+Compliant layer with a smooth onset (``onset_m`` = c0 > 0). With h = −g the overclosure::
+
+    t_N = 0                        h ≤ −c0
+    t_N = ε_N (h + c0)² / (4 c0)   −c0 < h < c0
+    t_N = ε_N h                    h ≥ c0           (the Winkler layer itself)
+
+continuous with its slope k_N = ∂t_N/∂h at ±c0 (ABAQUS's "softened" pressure–overclosure
+idea). Why: with the kinked law a node grazing the surface flips between zero and full
+stiffness from one Newton iterate to the next; the multipliers λ are not used (the layer's
+compression is physical, not a constraint violation).
+
+Regularised Coulomb friction (``slip_regularisation_m`` = δ > 0)::
+
+    f_T = −μ t_N g_T / √(|g_T|² + δ²)          (|f_T| < μ t_N, → μ t_N once |g_T| ≫ δ)
+
+with g_T measured from the node's touch-down point (the stick point of an open node follows
+it). It is ABAQUS's penalty friction with an "elastic slip" δ, made smooth: the sticking
+stiffness μ t_N / δ grows from zero with the normal force, so touch-down is continuous (with
+the return map a node entering contact gets the full ε_T at once and can flip stick ↔ slip
+at every iterate: measured on the finger, Newton cycled at |R| ≈ 0.1–0.4 N). Status: STICK
+while |g_T| ≤ δ, SLIP beyond.
     """
     radius_m: float
     normal_penalty_Pa_per_m: float
     friction_coefficient: float = 0.3
     tangential_penalty_ratio: float = 0.1
     penetration_tol_m: float = 1e-6
+    onset_m: float = 0.0
+    slip_regularisation_m: float = 0.0
 
     def __post_init__(self):
         if not (self.radius_m > 0 and self.normal_penalty_Pa_per_m > 0
                 and self.friction_coefficient >= 0 and self.tangential_penalty_ratio > 0
-                and self.penetration_tol_m > 0):
+                and self.penetration_tol_m > 0 and self.onset_m >= 0
+                and self.slip_regularisation_m >= 0):
             raise ValueError(f"invalid contact parameters {self}")
 
 
@@ -160,25 +189,38 @@ def node_contact(x: np.ndarray, areas: np.ndarray, params: ContactParams,
     epsN = params.normal_penalty_Pa_per_m * np.asarray(areas, dtype=float)
     epsT = params.tangential_penalty_ratio * epsN
     mu_f = params.friction_coefficient
-    tN_trial = history.multipliers - epsN * g
-    active = tN_trial > 0
-    tN = np.where(active, tN_trial, 0.0)
+    c0 = params.onset_m
+    if c0 > 0:
+        h = -g
+        band = np.abs(h) < c0
+        tN = np.where(h >= c0, epsN * h, np.where(band, epsN * (h + c0) ** 2 / (4 * c0), 0.0))
+        kN = np.where(h >= c0, epsN, np.where(band, epsN * (h + c0) / (2 * c0), 0.0))
+        active = h > -c0
+    else:
+        tN_trial = history.multipliers - epsN * g
+        active = tN_trial > 0
+        tN = np.where(active, tN_trial, 0.0)
+        kN = epsN
+    kN = kN * np.ones_like(epsN)
 
     I3 = np.eye(3)
     Pp = np.diag([1.0, 1.0, 0.0])
     nn = n[:, :, None] * n[:, None, :]
     dn = (Pp - nn) / r[:, None, None]                 # ∂n/∂x (symmetric)
-    Kb = epsN[:, None, None] * nn - (tN / r)[:, None, None] * (Pp - nn)
+    Kb = kN[:, None, None] * nn - (tN / r)[:, None, None] * (Pp - nn)
 
     d = x - history.stick_points
     T = I3 - nn
     gT = np.einsum("aij,aj->ai", T, d)
+    G = T - np.einsum("a,aij->aij", np.einsum("ai,ai->a", n, d), dn) \
+        - n[:, :, None] * np.einsum("aij,aj->ai", dn, d)[:, None, :]
+    if params.slip_regularisation_m > 0:
+        return _regularised_friction(g, n, tN, kN, active, gT, G, Kb, mu_f, areas,
+                                     params.slip_regularisation_m)
     t_trial = -epsT[:, None] * gT
     nt = np.linalg.norm(t_trial, axis=1)
     slip = active & (nt > mu_f * tN)
     stick = active & ~slip
-    G = T - np.einsum("a,aij->aij", np.einsum("ai,ai->a", n, d), dn) \
-        - n[:, :, None] * np.einsum("aij,aj->ai", dn, d)[:, None, :]
     tT = np.zeros((n_nodes, 3))
     tT[stick] = t_trial[stick]
     Kb[stick] += epsT[stick, None, None] * G[stick]
@@ -186,13 +228,40 @@ def node_contact(x: np.ndarray, areas: np.ndarray, params: ContactParams,
         gn = np.linalg.norm(gT[slip], axis=1)
         gh = gT[slip] / gn[:, None]
         tT[slip] = -mu_f * tN[slip, None] * gh
-        Kb[slip] += (-mu_f * epsN[slip, None, None] * gh[:, :, None] * n[slip, None, :]
+        Kb[slip] += (-mu_f * kN[slip, None, None] * gh[:, :, None] * n[slip, None, :]
                      + (mu_f * tN[slip] / gn)[:, None, None]
                      * np.einsum("aij,ajk->aik", I3 - gh[:, :, None] * gh[:, None, :],
                                  G[slip]))
     Kb[~active] = 0.0
     status = np.full(n_nodes, OPEN, dtype=np.int8)
     status[stick], status[slip] = STICK, SLIP
+    force = tN[:, None] * n + tT
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pressure = np.where(np.asarray(areas) > 0, tN / np.asarray(areas, dtype=float), 0.0)
+    state = ContactState(gap=g, normal=n, normal_force=tN, pressure=pressure,
+                         tangential_force=tT, force=force, status=status)
+    return state, Kb
+
+
+def _regularised_friction(g, n, tN, kN, active, gT, G, Kb, mu_f, areas, delta):
+    """State and blocks of ``node_contact`` under regularised Coulomb friction (ContactParams).
+
+    f_T = −μ t_N φ, φ = g_T/ρ, ρ = √(|g_T|² + δ²);
+    −∂f_T/∂x = −μ k_N φ⊗n + μ t_N (I/ρ − g_T⊗g_T/ρ³) G.
+    """
+    n_nodes = len(g)
+    rho = np.sqrt(np.einsum("ai,ai->a", gT, gT) + delta * delta)
+    phi = gT / rho[:, None]
+    tT = np.where(active[:, None], -mu_f * tN[:, None] * phi, 0.0)
+    dphi = (np.eye(3)[None] / rho[:, None, None]
+            - gT[:, :, None] * gT[:, None, :] / rho[:, None, None] ** 3)
+    KT = (-mu_f * kN[:, None, None] * phi[:, :, None] * n[:, None, :]
+          + (mu_f * tN / 1.0)[:, None, None] * np.einsum("aij,ajk->aik", dphi, G))
+    Kb = Kb + np.where(active[:, None, None], KT, 0.0)
+    Kb[~active] = 0.0
+    status = np.full(n_nodes, OPEN, dtype=np.int8)
+    slipping = np.linalg.norm(gT, axis=1) > delta
+    status[active & ~slipping], status[active & slipping] = STICK, SLIP
     force = tN[:, None] * n + tT
     with np.errstate(divide="ignore", invalid="ignore"):
         pressure = np.where(np.asarray(areas) > 0, tN / np.asarray(areas, dtype=float), 0.0)
@@ -238,6 +307,9 @@ def update_history(x: np.ndarray, state: ContactState, areas: np.ndarray,
     epsT = params.tangential_penalty_ratio * params.normal_penalty_Pa_per_m * np.asarray(areas)
     active = state.status != OPEN
     xs = np.array(x, dtype=float)
+    if params.slip_regularisation_m > 0:     # regularised: anchors stay at touch-down
+        xs[active] = history.stick_points[active]
+        return replace(history, multipliers=state.normal_force.copy(), stick_points=xs)
     xs[active] += state.tangential_force[active] / epsT[active, None]
     return replace(history, multipliers=state.normal_force.copy(), stick_points=xs)
 

@@ -257,3 +257,64 @@ def test_friction_stick_then_slip():
     Nsum = stD.normal_force.sum()
     assert stD.total_force[1] == pytest.approx(N, rel=1e-6)
     assert -stD.total_force[2] == pytest.approx(mu * Nsum, rel=1e-6)
+
+
+# ------------------------------------------------------------------- compliant layer, C¹ onset
+
+@pytest.mark.parametrize("shift, expect", [(1e-7, STICK), (1e-3, SLIP)])
+def test_smooth_onset_tangent_matches_finite_differences(shift, expect):
+    """Nodes inside the onset band and beyond it: stick and slip tangents vs differences."""
+    rng = np.random.default_rng(5)
+    c0 = 2e-5
+    x = _nodes(rng, 8, depth=3e-5)            # overclosure 3–30 µm: both sides of c0
+    areas = rng.uniform(1, 2, 8) * 1e-6
+    params = ContactParams(R, normal_penalty_Pa_per_m=1e9, onset_m=c0)
+    hist = ContactHistory(np.zeros(8), x + shift * rng.standard_normal((8, 3)))
+    state, K = node_contact(x, areas, params, hist)
+    h = -state.gap
+    assert np.any(h < c0) and np.any(h > c0)
+    assert np.all(state.status == expect)
+    Kfd = _fd_blocks(x, areas, params, hist, h=1e-10)
+    err = np.abs(K - Kfd).max(axis=(1, 2)) / np.abs(K).max(axis=(1, 2))
+    assert err.max() < 1e-5
+
+
+def test_smooth_onset_law_is_c1_and_winkler_beyond_the_band():
+    """t_N(h) continuous with its slope at ±c0, = ε h for h ≥ c0, 0 for h ≤ −c0."""
+    c0, eps, A = 1e-5, 1e9, 1e-6
+    params = ContactParams(R, normal_penalty_Pa_per_m=eps, onset_m=c0)
+    hs = np.array([-c0 * (1 + 1e-9), -c0 * (1 - 1e-9), c0 * (1 - 1e-9), c0 * (1 + 1e-9),
+                   5 * c0])
+    x = np.c_[R - hs, np.zeros_like(hs), np.zeros_like(hs)]
+    st, K = node_contact(x, np.full(len(hs), A), params, ContactHistory(np.zeros(len(hs)), x))
+    tN = st.normal_force
+    assert tN[0] == 0.0 and tN[1] == pytest.approx(0.0, abs=1e-12)
+    assert tN[2] == pytest.approx(eps * A * c0, rel=1e-8)
+    assert tN[3] == pytest.approx(eps * A * c0, rel=1e-8)
+    assert tN[4] == pytest.approx(eps * A * 5 * c0, rel=1e-12)
+    kN = K[:, 0, 0]       # normal along x: the curvature term has no xx part, K_xx = k_N
+    assert kN[1] == pytest.approx(0.0, abs=1e-3 * eps * A)
+    assert kN[2] == pytest.approx(eps * A, rel=1e-6) and kN[3] == pytest.approx(eps * A, rel=1e-6)
+
+
+@pytest.mark.parametrize("shift", [3e-6, 1e-4])
+def test_regularised_friction_tangent_and_cone(shift):
+    """Regularised Coulomb (δ): tangent vs central differences, |f_T| < μ t_N, → μ t_N."""
+    rng = np.random.default_rng(7)
+    delta = 1e-5
+    x = _nodes(rng, 8, depth=5e-5)
+    areas = rng.uniform(1, 2, 8) * 1e-6
+    params = ContactParams(R, normal_penalty_Pa_per_m=1e9, onset_m=2e-5,
+                           slip_regularisation_m=delta)
+    hist = ContactHistory(np.zeros(8), x + shift * rng.standard_normal((8, 3)))
+    st, K = node_contact(x, areas, params, hist)
+    act = st.status != OPEN
+    assert act.any()
+    Kfd = _fd_blocks(x, areas, params, hist, h=1e-10)
+    err = np.abs(K - Kfd)[act].max(axis=(1, 2)) / np.abs(K)[act].max(axis=(1, 2))
+    assert err.max() < 1e-5
+    ft = np.linalg.norm(st.tangential_force, axis=1)
+    assert np.all(ft[act] < 0.3 * st.normal_force[act])
+    if shift > 10 * delta:
+        assert np.all(st.status[act] == SLIP)
+        np.testing.assert_allclose(ft[act], 0.3 * st.normal_force[act], rtol=0.02)
