@@ -24,7 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fe_core.mesh import MESH_PRESETS, cached_mesh  # noqa: E402
-from fe_core.preload import GripPreloadError, build_preload, preload_to_grip  # noqa: E402
+from fe_core.preload import GripPreloadError, build_preload, preload_to_grips  # noqa: E402
 from fe_core.solvers import resolve_backend  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
 
@@ -51,13 +51,10 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
-    for G in args.grips:
-        t0 = time.perf_counter()
-        try:
-            st = preload_to_grip(setup, G)
-        except GripPreloadError as exc:
-            print(f"{G:5.1f} N: FAILED after {time.perf_counter() - t0:.0f} s: {exc.message}")
-            continue
+
+    def level(G, st):
+        """Called by the one flexion ramp as soon as grip level G is found (wall time is the
+        ramp's time so far: the levels share it)."""
         st.save(out / f"preload_{args.preset}_{G:g}N.npz")
         row = {"G": G, "state": st}
         if args.harmonic:
@@ -71,7 +68,13 @@ def main(argv=None) -> int:
                           for s in ("distal", "middle", "proximal")}
             row["t_harm"] = time.perf_counter() - t1
         rows.append(row)
-        print(f"{G:5.1f} N done in {st.wall_time_s:.0f} s", flush=True)
+        print(f"{G:5.1f} N done after {st.wall_time_s:.0f} s of ramp", flush=True)
+
+    t0 = time.perf_counter()
+    try:
+        preload_to_grips(setup, args.grips, on_level=level)
+    except GripPreloadError as exc:
+        print(f"FAILED after {time.perf_counter() - t0:.0f} s: {exc.message}")
 
     print()
     print(" target  grip_N  s_Nm    p_max distal/middle/proximal kPa   LE_max (d/m/p)        "

@@ -134,6 +134,34 @@ def preloaded_fe(mesh, materials: Mapping, displacement_m: np.ndarray,
                                K_dev=K_dev, weights=weights)
 
 
+def finite_rotation_terms(state: PreloadState, mesh, materials: Mapping,
+                          palm_arm: PalmArmParams, joints: JointParams, contact: ContactParams):
+    """(∂N/∂q (n_fe, n), geometric stiffness (n, n)) of the end faces' finite rotations at the
+    base state, in the linear model's unknowns (n = free FE DOFs + joint coordinates, the first
+    n of the preload's), or (None, None) for the undeformed state.
+
+    Why: the preload rotates the phalanges by up to tenths of a radian; linearising with the
+    small-rotation map T would move each rotated face non-rigidly (δθ × d with the reference
+    arm d instead of the rotated one), loading the 17.5 GPa bone with spurious strain. The
+    geometric term Σ_f A_fᵀ H_f A_f is the face reactions' (internal forces at the slaved
+    DOFs) work on the second derivative of the rotation (``fe_core.finite_rotation``).
+    """
+    from .preload import build_preload
+    q = np.asarray(state.q, dtype=float)
+    if not np.any(q):
+        return None, None
+    setup = build_preload(mesh, materials, palm_arm, joints, contact)
+    prob = setup.problem
+    if prob.rotations is None:
+        return None, None
+    prob._forces(q, 0.0, False)
+    f = prob.last_full_residual
+    n = setup.n_free + (max(s.stop for s in setup.layout.values()) - setup.n_free)
+    Tcorr = prob.rotations.jacobian_correction(q)[:setup.n_fe, :n].tocsr()
+    Krot = prob.rotations.geometric_stiffness(q, f)[:n, :n].tocsr()
+    return Tcorr, Krot
+
+
 def preloaded_contact_springs(points_current: np.ndarray, node_ids: np.ndarray,
                               areas: np.ndarray, layer: jt.CoveringLayer,
                               normal_force_N: np.ndarray, radius_m: float,
@@ -181,7 +209,8 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
     view = SimpleNamespace(points=mesh.points, skin_facets=mesh.skin_facets,
                            node_sets=dict(mesh.node_sets, contact=np.zeros(0, dtype=np.int64)),
                            joints=mesh.joints, covering_thickness_m=mesh.covering_thickness_m)
-    base = reduce_model(view, fe, palm_arm, joints, contact)
+    T_corr, K_rot = finite_rotation_terms(state, mesh, materials, palm_arm, joints, contact)
+    base = reduce_model(view, fe, palm_arm, joints, contact, T_correction=T_corr)
     T = base.meta["T"]
     n_fe = base.meta["n_fe"]
     node_dofs = base.meta["node_dofs"]
@@ -209,6 +238,8 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
     Kc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["K"])
     Cc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["C"])
     K0 = base.K0 + T.T @ Kc @ T
+    if K_rot is not None:
+        K0 = K0 + K_rot
     C = base.C + T.T @ Cc @ T
     B_K = base.B_K + np.asarray(T.T @ jt.block_column_on_dofs(n_fe, cdofs, cs["K"]))
     B_C = base.B_C + np.asarray(T.T @ jt.block_column_on_dofs(n_fe, cdofs, cs["C"]))

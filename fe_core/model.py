@@ -240,8 +240,13 @@ def build_linear_model(mesh, materials: Mapping[str, LinearElastic | MooneyRivli
 
 def reduce_model(mesh, fe, palm_arm: PalmArmParams = PalmArmParams(),
                  joints: JointParams = JointParams(),
-                 contact: ContactParams = ContactParams()) -> SecondOrderModel:
+                 contact: ContactParams = ContactParams(),
+                 T_correction: sp.spmatrix | None = None) -> SecondOrderModel:
     """Build the SecondOrderModel from assembled FE operators ``fe`` (an ``AssembledFE``).
+
+    T_correction (n_fe, n) is added to the kinematic map T: the finite-rotation term ∂N/∂q of
+    a rotated base state (``fe_core.finite_rotation``), so that the vibration moves each end
+    face rigidly about its *rotated* position.
 
     K0 = Tᵀ (K_elastic + K_vol + K_c) T + joint springs + K_ground + K_L
     C  = Tᵀ (C_rayleigh + C_c) T + joint dashpots + D_ground + D_L
@@ -266,6 +271,10 @@ def reduce_model(mesh, fe, palm_arm: PalmArmParams = PalmArmParams(),
     n_g = J.shape[1]
     Tj = sp.block_diag([sp.identity(n_free, format="csr"), sp.csr_matrix(J)], format="csr")
     T = (Tc @ Tj).tocsr()
+    if T_correction is not None:
+        if T_correction.shape != T.shape:
+            raise ValueError(f"T_correction shape {T_correction.shape} != T {T.shape}")
+        T = (T + T_correction).tocsr()
     n = n_free + n_g
     gi = {k: np.arange(s.start, s.stop) + n_free for k, s in layout.items()}
 

@@ -34,6 +34,7 @@ geometric force ramp is a problem-side mapping of a linear load factor).
 """
 from __future__ import annotations
 
+import logging
 import warnings
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
@@ -49,6 +50,8 @@ from .hyperelastic import ElementGroup, ElementInversionError, assemble_internal
 __all__ = ["NewtonOptions", "ConvergedState", "SolveResult", "PreloadDivergedError",
            "StepFailure", "newton_solve", "solve_load_path", "spsolve_checked",
            "constraint_map", "CylinderContact", "StaticProblem"]
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -67,6 +70,8 @@ class NewtonOptions:
     max_al_passes: int = 20
     max_backtracks: int = 4       # halvings of a Newton correction that inverts elements
     tangent_predictor: bool = True  # start each step from the linearised (Euler) predictor
+    secant_predictor: bool = False  # start from the extrapolation of the last two accepted
+                                    # states (first step: tangent predictor if enabled)
 
 
 @dataclass(frozen=True)
@@ -155,6 +160,9 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
     for it in range(opts.max_iter + 1):
         rn = float(np.linalg.norm(R))
         rec["residual_norms"].append(rn)
+        log.debug("λ %.6g it %d |R| %.3e |ΔuR| %s α %s", load_factor, it, rn,
+                  "-" if e_last is None else f"{e_last:.3e}",
+                  rec["line_search"][-1] if rec.get("line_search") else "-")
         if not np.isfinite(rn):
             rec["iterations"] = it
             raise StepFailure("non-finite residual", rec)
@@ -229,6 +237,23 @@ def tangent_predictor(problem, u: np.ndarray, lf_old: float, lf_new: float,
     return u
 
 
+def secant_predictor(problem, prev: ConvergedState, last: ConvergedState,
+                     lf_new: float) -> np.ndarray:
+    """u_n + (u_n − u_{n−1}) (λ_new − λ_n)/(λ_n − λ_{n−1}): the path's secant, or u_n if that
+    inverts an element. Why: on the finger's contact the Euler predictor (tangent at u_n,
+    contact set frozen) left residuals of 50–250 N against a 4 N grip; the secant carries the
+    contact set's change along."""
+    dl = last.load_factor - prev.load_factor
+    if dl == 0:
+        return last.u
+    u = last.u + (last.u - prev.u) * ((lf_new - last.load_factor) / dl)
+    try:
+        problem.residual(u, lf_new)
+    except ElementInversionError:
+        return last.u
+    return u
+
+
 def solve_load_path(problem, u0: np.ndarray, load_factor_start: float = 0.0,
                     load_factor_end: float = 1.0, opts: NewtonOptions = NewtonOptions(),
                     stations: Sequence[float] = (), linear_solver: Callable = spsolve_checked,
@@ -249,6 +274,7 @@ def solve_load_path(problem, u0: np.ndarray, load_factor_start: float = 0.0,
     targets = sorted({float(s) for s in stations if direction * (s - lf) > 0
                       and direction * (end - s) > 0} | {end}, key=lambda s: direction * s)
     last = ConvergedState(np.array(u0, dtype=float), lf, get_h())
+    prev: ConvergedState | None = None
     history: list = []
     dl = min(opts.initial_step, opts.max_step) * abs(end - lf) if end != lf else 0.0
     dl_min = opts.min_step * max(abs(end - lf), 1e-300)
@@ -265,7 +291,9 @@ def solve_load_path(problem, u0: np.ndarray, load_factor_start: float = 0.0,
                    "increment": lf_new - last.load_factor}
             try:
                 u = last.u
-                if opts.tangent_predictor:
+                if opts.secant_predictor and prev is not None:
+                    u = secant_predictor(problem, prev, last, lf_new)
+                elif opts.tangent_predictor:
                     u = tangent_predictor(problem, last.u, last.load_factor, lf_new,
                                           linear_solver, opts)
                 n_it = 0
@@ -294,7 +322,7 @@ def solve_load_path(problem, u0: np.ndarray, load_factor_start: float = 0.0,
                 continue
             if commit is not None:
                 commit(u, lf_new)
-            last = ConvergedState(u, lf_new, get_h())
+            prev, last = last, ConvergedState(u, lf_new, get_h())
             if on_step is not None:
                 on_step(last)
             if n_it <= opts.easy_iterations:
@@ -358,6 +386,9 @@ class StaticProblem:
     f_external      λ → full-length nodal external force (N), or None
     q_external      λ → generalised force on the reduced unknowns (N), e.g. a platen's load
     contact         CylinderContact or None
+    rotations       ``fe_core.finite_rotation.FaceRotations`` or None: u = T q + N(q) with the
+                    exact rigid motion of coupled faces (Jacobian T + ∂N/∂q, plus its
+                    geometric stiffness in the tangent)
     """
     groups: Sequence[ElementGroup]
     T: sp.csr_matrix
@@ -365,6 +396,7 @@ class StaticProblem:
     f_external: Callable[[float], np.ndarray] | None = None
     q_external: Callable[[float], np.ndarray] | None = None
     contact: CylinderContact | None = None
+    rotations: Any = None
     last_contact_state: Any = field(default=None, repr=False)
     accepted_contact_state: Any = field(default=None, repr=False)  # at the last commit
 
@@ -374,6 +406,8 @@ class StaticProblem:
 
     def full(self, q: np.ndarray, lf: float) -> np.ndarray:
         u = self.T @ q
+        if self.rotations is not None:
+            u = u + self.rotations.correction(q)
         return u + self.u_prescribed(lf) if self.u_prescribed is not None else u
 
     def reduce(self, u: np.ndarray, lf: float) -> np.ndarray:
@@ -399,13 +433,26 @@ class StaticProblem:
             f = f - fc
             if need_tangent:
                 K = K + Kc
-        R = self.T.T @ f
+        self.last_full_residual = f
+        Jk = self.jacobian(q)
+        R = Jk.T @ f
         if self.q_external is not None:
             qe = self.q_external(lf)
             scale.append(np.linalg.norm(qe))
             R = R - qe
         self._scale = float(max(scale))
-        return R, ((self.T.T @ K @ self.T).tocsr() if need_tangent else None)
+        if not need_tangent:
+            return R, None
+        Kq = Jk.T @ K @ Jk
+        if self.rotations is not None:
+            Kq = Kq + self.rotations.geometric_stiffness(q, f)
+        return R, Kq.tocsr()
+
+    def jacobian(self, q: np.ndarray) -> sp.csr_matrix:
+        """∂u/∂q at q: T, plus the finite-rotation term when ``rotations`` is set."""
+        if self.rotations is None:
+            return self.T
+        return (self.T + self.rotations.jacobian_correction(q)).tocsr()
 
     def residual(self, q, lf):
         return self._forces(q, lf, False)[0]
@@ -439,7 +486,7 @@ class StaticProblem:
 
     def augment(self, q, lf) -> bool:
         """AL pass: True (and λ ← t_N) while some contact node penetrates beyond tolerance."""
-        if self.contact is None:
+        if self.contact is None or self.contact.params.onset_m > 0:   # compliant layer: no AL
             return False
         st = self.contact_state(q, lf)
         if max_penetration(st) <= self.contact.params.penetration_tol_m:

@@ -50,13 +50,33 @@ the squeezing effort); the total resultant |Σ f_i| and the sum of magnitudes Σ
 too (``grip_total_force_N``, ``normal_force_sum_N``) — the latter is larger since the finger
 wraps ~100° of the handle and the normals partly cancel.
 
-Root search on the moment scale
--------------------------------
-``preload_to_grip`` ramps s geometrically (``solve_load_path``: cutback, inversion guard,
-Newton with force and energy tests), extrapolates log G vs log s until the target is bracketed,
-then refines by Illinois regula falsi in (log s, log G), always restarting from the converged
-state just below the target (so the friction history follows a monotone loading path) until
-|G / G_target − 1| ≤ 0.5 %.
+Load control: the mean flexion, not the moment
+----------------------------------------------
+The moments stay in the fixed ratio r (Fig. 3) with the common scale s an *unknown*, and the
+ramp prescribes the moment-weighted mean flexion ψ = Σ r_j φ_j / Σ r_j, the displacement
+work-conjugate to the load pattern (``FlexionControl``: a bordered Newton system, as in
+displacement-controlled / arc-length loading). Why: before and at first contact the finger
+hangs on the 0.01 N·m/rad joint springs, and a moment increment swings it by ΔM/k into the
+covering; the moment-driven ramp of session 1 never converged past s ≈ 0.04 N·m. The contact
+law is made C¹ (onset band) and the friction regularised (elastic slip δ), so Newton sees a
+continuous tangent (``fe_core.contact``); the end faces rotate exactly
+(``fe_core.finite_rotation``), since the grip flexes the joints by tenths of a radian.
+
+Root search
+-----------
+``preload_to_grips`` raises ψ until the grip passes each target and refines by Illinois regula
+falsi on G(ψ), restarting from the ramp's converged state just below the target (a monotone
+loading path for the friction history) until |G / G_target − 1| ≤ 0.5 %. One ramp serves all
+levels.
+
+Torque about the handle axis (a property of the model, measured)
+---------------------------------------------------------------
+The MCP moment acts between the proximal phalanx and the palm mass M, which has translational
+DOFs only: it is an external torque on the finger. Normal contact forces point through the
+handle axis and the two K_L links run to it, so about that axis only friction (≤ μ R Σ t_N, R
+the covered radius) and the soft ground springs (997 N/m) can react M_mcp. A moment ratio whose
+MCP share exceeds what friction can carry makes the hand roll round the handle instead of
+squeezing it (see ``moment_ratio`` in ``fingervib/default.toml``).
 """
 from __future__ import annotations
 
@@ -75,6 +95,8 @@ import scipy.sparse as sp
 from lumped.params import PalmArmParams
 
 from . import joints as jt
+from .atomic import atomic_write
+from .finite_rotation import FaceRotations
 from .contact import OPEN, SLIP, STICK, ContactHistory, ContactParams, max_penetration
 from .hyperelastic import ElementGroup, deformation_gradient, element_group, n_unknowns
 from .materials import LinearElastic, MooneyRivlin, long_term_ratio
@@ -85,7 +107,8 @@ from .nonlinear import (ConvergedState, CylinderContact, NewtonOptions, PreloadD
 from .solvers import factorize, is_symmetric, resolve_backend
 
 __all__ = ["PreloadParams", "PreloadSetup", "PreloadState", "GripPreloadError",
-           "GripNotReachedError", "build_preload", "solve_moment", "preload_to_grip",
+           "GripNotReachedError", "build_preload", "solve_flexion", "preload_to_grip",
+           "preload_to_grips", "FlexionControl",
            "zero_state", "long_term_material", "static_law", "covering_stiffness_ratio",
            "GRIP_RANGE_N", "SOFT_GROUPS", "check_grip_target", "make_linear_solver"]
 
@@ -102,16 +125,20 @@ JOINT_ORDER = ("dip", "pip", "mcp")
 # ----------------------------------------------------------------------------------------------
 
 def _default_newton() -> NewtonOptions:
-    # rtol 1e-8 of the force scale (|f_int| ~ the contact forces, N): the bone/tissue stiffness
-    # ratio ~1e7 leaves round-off near 1e-12 relative, so 1e-8 is reachable and far below any
-    # physical effect; small first increments because s spans ~4 decades geometrically.
-    # no Euler predictor: it linearises about the committed state, whose AL multipliers were
-    # just updated (λ ← t_N), and measured residuals of 10–50 N against mN loads after it; a
-    # moment load has no prescribed displacements, so starting from u_n costs nothing
-    # easy_iterations 10: a step of ~12 Newton iterations (first contact, AL passes) is normal
-    # here; growing the increment only below 6 kept it at ×1.27 in s for dozens of steps
-    return NewtonOptions(rtol=1e-8, atol=1e-9, initial_step=0.1, max_step=0.5, max_iter=20,
-                         min_step=1e-3, tangent_predictor=False, easy_iterations=10)
+    # Residual floor (measured): Newton stagnates at |R| ≈ 4e-6 N once the grip is a few N —
+    # PARDISO's backward error (~1e-9) times |K||Δu| with the 17.5 GPa bone in K — and the
+    # correction energy then stalls ~1e-5 below its first value. So: |R| ≤ max(1e-6 × scale,
+    # 2e-5 N) with |Δu·R| ≤ 1e-9 of the first; 2e-5 N is ≤ 2e-6 of any grip target (≥ 10 N).
+    # Predictors: the secant of the last two states within a path (the Euler predictor left
+    # 50–250 N of residual on the contact), the Euler one for a path's first step.
+    # easy_iterations 10: a flexion step typically takes 6–9 iterations (contact set changes,
+    # PARDISO's perturbed pivots on the indefinite u–p tangent make the last ones linear);
+    # growing only below 6 kept the increment at its first value for hundreds of steps.
+    # increments are set per path by _Runner (in rad of mean flexion), these are fallbacks
+    return NewtonOptions(rtol=1e-6, atol=2e-5, energy_rtol=1e-9, initial_step=0.05,
+                         max_step=0.2, max_iter=25,
+                         min_step=1e-4, tangent_predictor=True, secant_predictor=True,
+                         easy_iterations=10)
 
 
 @dataclass(frozen=True)
@@ -120,26 +147,38 @@ class PreloadParams:
 
     moment_ratio         (r_dip, r_pip, r_mcp): M_j = s r_j (N·m), constant during the ramp
     friction_coefficient Coulomb μ (paper 0.3)
-    penetration_tol      fraction of the covering thickness allowed as penetration (0.1)
+    penalty_factor       normal penalty / the covering's Winkler stiffness E_eff/t (1: the
+                         physical layer)
+    contact_onset_m      c0 of the C¹ onset of the layer law (``fe_core.contact``), m
+    elastic_slip_m       δ of the regularised Coulomb friction (``fe_core.contact``), m: the
+                         slip at which |f_T| = μ t_N/√2; ABAQUS's default elastic slip is
+                         0.5 % of the contact element size (4 mm on coarse meshes → 20 µm)
+    penetration_tol      fraction of the covering thickness its compression may reach; beyond
+                         it the linear Winkler layer is out of its range (flagged, see
+                         ``PreloadState.max_penetration_m``)
     candidate_gap_m      skin nodes with an initial gap below this (and facing the handle,
                          cosine ≥ candidate_min_cos) are contact candidates; wider than the
                          mesh's 'contact' set because the compressed tissue bulges sideways
-    start_moment_Nm      s at the start of the geometric ramp (first contact is soft)
-    stabilisation_Nm_per_rad  k_s of the temporary contact stabilisation (``GripProblem``)
-    max_moment_Nm        s above which a grip target counts as unreachable
+    finite_rotations     exact rigid motion of the end faces (``fe_core.finite_rotation``);
+                         False: the linear coupling (only for small-rotation checks)
+    flexion_step_rad     first increment of the controlled mean flexion ψ (rad)
+    max_flexion_step_rad largest increment of ψ (rad)
+    max_flexion_rad      ψ above which a grip target counts as unreachable (rad)
     grip_rtol            root-search tolerance on the grip force (0.5 %)
     backend              linear solver for Newton (``fe_core.solvers.factorize``)
     """
     moment_ratio: tuple[float, float, float] = (1.0, 2.0, 3.0)
     friction_coefficient: float = 0.3
-    penetration_tol: float = 0.05
+    penalty_factor: float = 1.0
+    contact_onset_m: float = 2e-5
+    elastic_slip_m: float = 2e-5
+    penetration_tol: float = 0.1
     candidate_gap_m: float = 0.004
     candidate_min_cos: float = 0.3
-    start_moment_Nm: float = 1e-5
-    max_moment_Nm: float = 5.0
-    probe_moment_Nm: float = 0.05
-    stabilisation_Nm_per_rad: float = 1.0
-    penalty_factor: float = 0.01
+    finite_rotations: bool = True
+    flexion_step_rad: float = 0.004
+    max_flexion_step_rad: float = 0.02
+    max_flexion_rad: float = 1.2
     grip_rtol: float = 0.005
     max_root_iterations: int = 15
     newton: NewtonOptions = field(default_factory=_default_newton)
@@ -150,10 +189,16 @@ class PreloadParams:
         if r.shape != (3,) or np.any(r < 0) or r.sum() <= 0 or not np.all(np.isfinite(r)):
             raise ValueError(f"moment_ratio {self.moment_ratio} must be 3 non-negative values "
                              "(DIP, PIP, MCP) with a positive sum")
-        if not 0 < self.start_moment_Nm < self.max_moment_Nm:
-            raise ValueError("need 0 < start_moment_Nm < max_moment_Nm")
+        if not 0 < self.flexion_step_rad <= self.max_flexion_step_rad < self.max_flexion_rad:
+            raise ValueError("need 0 < flexion_step_rad ≤ max_flexion_step_rad < "
+                             f"max_flexion_rad, got {self.flexion_step_rad}, "
+                             f"{self.max_flexion_step_rad}, {self.max_flexion_rad}")
         if not 0 < self.grip_rtol < 0.1:
             raise ValueError(f"grip_rtol {self.grip_rtol} must be in (0, 0.1)")
+        if not (self.penalty_factor > 0 and self.contact_onset_m >= 0
+                and self.penetration_tol > 0):
+            raise ValueError("penalty_factor and penetration_tol must be > 0, "
+                             "contact_onset_m ≥ 0")
 
 
 class GripPreloadError(PreloadDivergedError):
@@ -316,136 +361,97 @@ def make_linear_solver(backend: str = "auto"):
     return solve
 
 
-def with_line_search(linear_solver, problem, slack: float = 0.8, min_alpha: float = 0.05,
-                     max_trials: int = 4):
-    """Wrap ``linear_solver`` so that a Newton correction du = −K⁻¹R is scaled by an energy
-    line search (Crisfield's "slack" search on g(α) = du · R(q + α du), the derivative of the
-    potential along du): α = 1 is kept when |g(1)| ≤ slack |g(0)|, else α comes from secant
-    steps on g (clipped to [min_alpha, 1]).
-
-    Why: ``fe_core.nonlinear.newton_solve`` takes full steps and the piecewise-linear contact
-    law makes Newton cycle between contact sets (measured: a rim node toggling open/closed in
-    a 3-cycle for 20 iterations). A residual-*norm* search is wrong here: a full step that
-    rotates a bony segment by the linearised field stretches it by θ²/2, whose 17.5 GPa
-    stress makes |R| jump (0.7 N for 5·10⁻⁴ rad against 7·10⁻⁵ N·m of load) although the
-    step is right; that stress is orthogonal to the rotation, so g(α) ignores it. Only solves
-    whose right-hand side is −R of the problem's last Newton iterate are searched.
-    """
-    from .hyperelastic import ElementInversionError
-
-    def g_of(q, lf, du, a):
-        try:
-            return float(du @ problem.residual(q + a * du, lf))
-        except ElementInversionError:
-            return np.inf
-
-    def solve(K, b):
-        du = linear_solver(K, b)
-        last = problem.last_eval
-        if last is None or last[2].shape != b.shape or not np.array_equal(b, -last[2]):
-            return du
-        q, lf, R = last
-        g0 = float(du @ R)
-        if not g0 < 0:          # not a descent direction (slip tangent): keep Newton's step
-            return du
-        a_lo, g_lo, a, g = 0.0, g0, 1.0, g_of(q, lf, du, 1.0)
-        for _ in range(max_trials):
-            if np.isfinite(g) and abs(g) <= slack * abs(g0):
-                break
-            if not np.isfinite(g):
-                a_new = 0.5 * a
-            elif g > 0:         # overshoot: secant between the bracketing α's
-                a_new = a_lo - g_lo * (a - a_lo) / (g - g_lo)
-            else:               # still descending at α: the step is fine as it is
-                break
-            a_new = float(np.clip(a_new, max(min_alpha, 0.1 * a), 0.9 * a))
-            g_new = g_of(q, lf, du, a_new)
-            if np.isfinite(g_new) and g_new < 0:
-                a_lo, g_lo = a_new, g_new
-            else:
-                a, g = a_new, g_new
-            a_best = a_new
-            a, g = (a_best, g_new) if np.isfinite(g_new) else (a, g)
-        return a * du
-
-    solve.backend = getattr(linear_solver, "backend", "")
-    return solve
-
-
 # ----------------------------------------------------------------------------------------------
 # The static problem
 # ----------------------------------------------------------------------------------------------
 
 @dataclass
 class GripProblem(StaticProblem):
-    """``StaticProblem`` plus linear lumped springs on the reduced unknowns (K_lump q), the
-    moment load s(λ) · m with s on a geometric path s_a (s_b/s_a)^λ set per solve, and a
-    temporary *contact stabilisation* on the flexion angles.
-
-    Stabilisation (why): before and just after first contact the finger hangs on the
-    0.01 N·m/rad joint springs; a Newton iterate then swings it by ΔM/k into the covering
-    (penalty ~10⁴ N/m per node against millinewton loads), the next one lifts it off, and the
-    handful of touching nodes chatter (measured: no convergence in 20 iterations with 1–4
-    nodes cycling). As ABAQUS's contact stabilisation does, a rotational spring k_s on each
-    φ_j anchored at the last converged state, force k_s (φ − φ_n), resists the *increment*
-    only; once a load path ends, ``release`` removes it at constant moment (k_s (1 − λ) → 0,
-    anchor fixed), so every state reported is an equilibrium without it.
-    """
+    """``StaticProblem`` of the finger on the reduced unknowns q, plus the linear lumped springs
+    K_lump q (joint springs, palm links). The joint moments s·m are applied by
+    ``FlexionControl``, which makes s an unknown."""
     K_lump: sp.csr_matrix | None = None
-    moment_vector: np.ndarray | None = None  # (n_q,) ratio on the φ DOFs
-    path: tuple[float, float] = (0.0, 0.0)
-    K_stab: sp.csr_matrix | None = None      # diagonal k_s on the φ DOFs (N·m/rad)
-    stab_mode: str = "off"                   # 'off' | 'follow' (anchor = last state) | 'release'
-    anchor: np.ndarray | None = None
-    previous_anchor: np.ndarray | None = None
-    last_eval: tuple | None = field(default=None, repr=False)
-    moment_start: np.ndarray | None = None   # (n_q,) generalised moments at λ = 0, or None
-    push_stiffness: float = 100.0            # N·m/rad of the displacement-controlled push
-    push_angles: np.ndarray | None = None    # (n_q,) φ target at λ = 1 of the push
-
-    def push_moments(self, q) -> np.ndarray:
-        """Generalised moments the push springs exert at q, k_p (φ_target − φ) (N·m)."""
-        return self.push_stiffness * (self.push_angles - self._phi_mask * q)
-
-    def moment_scale(self, lf: float) -> float:
-        """s(λ) in N·m per unit ratio: geometric from s_a to s_b (constant if s_a = s_b)."""
-        a, b = self.path
-        if a <= 0.0:
-            return b * lf
-        return a * (b / a) ** lf
-
-    def _q_ext(self, lf):
-        if self.stab_mode == "push":
-            return np.zeros_like(self.moment_vector)
-        if self.moment_start is not None:   # transition from arbitrary moments to s_b r
-            return (1.0 - lf) * self.moment_start + lf * self.path[1] * self.moment_vector
-        return self.moment_scale(lf) * self.moment_vector
-
-    def stab_factor(self, lf: float) -> float:
-        return {"off": 0.0, "push": 0.0, "follow": 1.0, "release": 1.0 - lf}[self.stab_mode]
+    moment_vector: np.ndarray | None = None  # (n_q,) the ratio r_j on the φ_j DOFs
 
     def _forces(self, q, lf, need_tangent):
         R, K = super()._forces(q, lf, need_tangent)
         R = R + self.K_lump @ q
         if need_tangent:
-            K = K + self.K_lump
-        if self.stab_mode == "push":
-            R = R - self.push_stiffness * (lf * self.push_angles - self._phi_mask * q)
-            if need_tangent:
-                K = K + self.push_stiffness * sp.diags(self._phi_mask)
-        c = self.stab_factor(lf) if self.K_stab is not None else 0.0
-        if c:
-            R = R + c * (self.K_stab @ (q - self.anchor))
-            if need_tangent:
-                K = K + c * self.K_stab
-        if need_tangent:   # the Newton iterate (what the line search starts from)
-            self.last_eval = (q, lf, R)
-        return R, (K.tocsr() if need_tangent else None)
+            K = (K + self.K_lump).tocsr()
+        return R, K
 
-    def commit(self, q, lf):
-        super().commit(q, lf)
-        if self.stab_mode == "follow":
-            self.previous_anchor, self.anchor = self.anchor, np.array(q)
+
+@dataclass
+class FlexionControl:
+    """Moment-driven grip under control of the mean flexion (the load-conjugate displacement).
+
+    Unknowns z = [q; s]: the reduced displacements and the moment scale s (N·m per unit ratio,
+    M_j = s r_j, the ratio r fixed: Fig. 3's proportional loading). Equations::
+
+        R_q(q) − s m = 0                      equilibrium under the moments s r_j on φ_j
+        ψ(λ) − (m · q) / Σr = 0               the moment-weighted mean flexion prescribed
+
+    with ψ(λ) = ψ_a + λ (ψ_b − ψ_a). The tangent is the bordered, symmetric matrix
+    [[K, −m], [−mᵀ/Σr, 0]] (scaled so it stays symmetric: the last row is multiplied by Σr).
+
+    Why not ramp s itself: before contact the finger hangs on the 0.01 N·m/rad joint springs,
+    so a moment increment swings it by ΔM/k into the covering and Newton chatters between
+    contact sets (session 1: no moment path converged). Prescribing the work-conjugate
+    displacement Σ r_j φ_j gives the same loading — the moments stay in the fixed ratio, s is
+    the reaction — and a bounded motion per increment through first contact (displacement
+    control of a proportional load, as arc-length methods do). The grip then grows
+    monotonically with ψ, and the root search runs on ψ.
+    """
+    problem: GripProblem
+    psi_path: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self):
+        m = np.asarray(self.problem.moment_vector, dtype=float)
+        self.m = m
+        self.r_sum = float(m.sum())
+        self.n_q = m.size
+        mc = sp.csr_matrix(-m[:, None])
+        self._border = mc
+
+    def psi(self, lf: float) -> float:
+        a, b = self.psi_path
+        return a + lf * (b - a)
+
+    def mean_flexion(self, q) -> float:
+        return float(self.m @ q) / self.r_sum
+
+    def _f(self, z, lf, need):
+        q, s = z[:-1], z[-1]
+        R, K = self.problem._forces(q, lf, need)
+        Rz = np.concatenate([R - s * self.m, [self.r_sum * self.psi(lf) - self.m @ q]])
+        if not need:
+            return Rz, None
+        return Rz, sp.bmat([[K, self._border], [self._border.T, None]], format="csr")
+
+    def residual(self, z, lf):
+        return self._f(z, lf, False)[0]
+
+    def residual_and_tangent(self, z, lf):
+        return self._f(z, lf, True)
+
+    def tangent(self, z, lf):
+        return self._f(z, lf, True)[1]
+
+    def force_scale(self, z, lf) -> float:
+        self.problem._forces(z[:-1], lf, False)
+        return max(self.problem._scale, float(np.linalg.norm(z[-1] * self.m)))
+
+    def get_history(self):
+        return self.problem.get_history()
+
+    def set_history(self, h):
+        self.problem.set_history(h)
+
+    def augment(self, z, lf) -> bool:
+        return self.problem.augment(z[:-1], lf)
+
+    def commit(self, z, lf):
+        self.problem.commit(z[:-1], lf)
 
 
 @dataclass
@@ -472,7 +478,8 @@ class PreloadSetup:
 
 def _reduction(mesh, vbasis, n_fe: int, n_p: int, joints: JointParams):
     """T for [u_fe; p̂] = T q: fe_core.model's rigid end faces + joint coordinates, identity on
-    the pressures. Returns (T, n_free, layout with absolute slices in q)."""
+    the pressures. Returns (T, n_free, layout with absolute slices in q, FaceRotations of the
+    five end faces: their exact rigid motion, ``fe_core.finite_rotation``)."""
     frames = mesh.joints
     couplings = [face_coupling(vbasis, mesh.node_sets[ns], name, frames[j].origin)
                  for name, ns, j in REFERENCE_POINTS]
@@ -484,7 +491,14 @@ def _reduction(mesh, vbasis, n_fe: int, n_p: int, joints: JointParams):
                                             sp.csr_matrix(J)])).tocsr(),
                        sp.identity(n_p, format="csr")], format="csr")
     layout = {k: slice(s.start + n_free, s.stop + n_free) for k, s in lay.items()}
-    return T, n_free, layout
+    n_q = T.shape[1]
+    theta_rows = []
+    for j in range(len(couplings)):
+        A = np.zeros((3, n_q))
+        A[:, n_free:n_free + J.shape[1]] = J[6 * j + 3:6 * j + 6]
+        theta_rows.append(A)
+    rot = FaceRotations.from_couplings(couplings, theta_rows, T.shape[0])
+    return T, n_free, layout, rot
 
 
 def _lumped_stiffness(n_q: int, layout, links, joints: JointParams) -> sp.csr_matrix:
@@ -545,7 +559,7 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
             raise TypeError(f"group {name!r}: unsupported material {type(m).__name__}")
         groups.append(g)
     n_tot = n_unknowns(basis, groups)
-    T, n_free, layout = _reduction(mesh, vbasis, n_fe, n_tot - n_fe, joints)
+    T, n_free, layout, rot = _reduction(mesh, vbasis, n_fe, n_tot - n_fe, joints)
     n_q = T.shape[1]
 
     # contact candidates: the mesh's set plus skin nodes that may touch once the tissue bulges
@@ -563,7 +577,9 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
                             normal_penalty_Pa_per_m=params.penalty_factor * eps_p,
                             friction_coefficient=params.friction_coefficient,
                             tangential_penalty_ratio=ratio,
-                            penetration_tol_m=params.penetration_tol * layer.thickness_m)
+                            penetration_tol_m=params.penetration_tol * layer.thickness_m,
+                            onset_m=params.contact_onset_m,
+                            slip_regularisation_m=params.elastic_slip_m)
     cc = CylinderContact(pts[cand].copy(), 3 * cand[:, None] + np.arange(3), areas, cparams)
 
     links = jt.palm_link_matrices(palm_arm, np.asarray(mesh.joints["mcp"].origin, float))
@@ -571,13 +587,8 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
     mvec = np.zeros(n_q)
     for j, r in zip(JOINT_ORDER, params.moment_ratio):
         mvec[layout[f"{j}_flex"].start] = r
-    stab = np.zeros(n_q)
-    for j in JOINT_ORDER:
-        stab[layout[f"{j}_flex"].start] = params.stabilisation_Nm_per_rad
     prob = GripProblem(groups=groups, T=T, contact=cc, K_lump=K_lump, moment_vector=mvec,
-                       K_stab=sp.diags(stab, format="csr"))
-    prob._phi_mask = (stab != 0).astype(float)
-    prob.q_external = prob._q_ext
+                       rotations=rot if params.finite_rotations else None)
     node_seg = np.zeros(mesh.n_nodes, dtype=int)
     node_seg[np.asarray(mesh.tets).ravel()] = np.repeat(np.asarray(mesh.element_segment), 4)
     return PreloadSetup(mesh=mesh, materials=dict(materials), palm_arm=palm_arm, joints=joints,
@@ -627,6 +638,8 @@ class PreloadState:
     n_cutbacks: int
     wall_time_s: float
     history: tuple = ()
+    flexion_rad: tuple = ()             # relative flexion φ_dip, φ_pip, φ_mcp
+    mean_flexion_rad: float = 0.0       # the controlled ψ = Σ r_j φ_j / Σ r_j
 
     @property
     def max_joint_rotation_rad(self) -> float:
@@ -667,7 +680,7 @@ class PreloadState:
             raise ValueError(f"PreloadState file {path} is unreadable or corrupt: {err!r}") \
                 from err
         for k in ("moment_ratio", "moments_Nm", "max_contact_pressure_Pa",
-                  "max_compressive_log_strain_per_segment"):
+                  "max_compressive_log_strain_per_segment", "flexion_rad"):
             scal[k] = tuple(scal[k])
         scal["history"] = tuple(scal["history"])
         return cls(**scal, **data)
@@ -724,7 +737,7 @@ def joint_rotations(q: np.ndarray, layout) -> dict[str, float]:
 def _make_state(setup: PreloadSetup, q: np.ndarray, s: float, cstate, history: ContactHistory,
                 stats: dict, hist: Sequence) -> PreloadState:
     prob = setup.problem
-    full = setup.T @ q
+    full = prob.full(q, 0.0)
     u = full[:setup.n_fe]
     pres = [setup.groups[i].pressure_scale * full[setup.groups[i].pressure_dofs]
             for i in setup.soft_group_index]
@@ -747,6 +760,7 @@ def _make_state(setup: PreloadSetup, q: np.ndarray, s: float, cstate, history: C
     uM = q[setup.layout["palm"]]
     links = setup.palm_links
     r = np.asarray(setup.params.moment_ratio, float)
+    phi = tuple(float(q[setup.layout[f"{j}_flex"].start]) for j in JOINT_ORDER)
     return PreloadState(
         mesh_hash=setup.mesh.content_hash() if hasattr(setup.mesh, "content_hash") else "",
         q=np.array(q), displacement_m=np.array(u), pressure_Pa=pressure,
@@ -770,7 +784,8 @@ def _make_state(setup: PreloadSetup, q: np.ndarray, s: float, cstate, history: C
         palm_link_force_N=-(links["K_ground"] + links["K_L"]) @ uM,
         newton_iterations=int(stats.get("iterations", 0)), n_steps=int(stats.get("steps", 0)),
         n_cutbacks=int(stats.get("cutbacks", 0)), wall_time_s=float(stats.get("wall", 0.0)),
-        history=_clean_history(hist))
+        history=_clean_history(hist), flexion_rad=phi,
+        mean_flexion_rad=float(np.dot(r, phi) / r.sum()))
 
 
 def zero_state(setup: PreloadSetup) -> PreloadState:
@@ -788,88 +803,93 @@ def zero_state(setup: PreloadSetup) -> PreloadState:
 
 @dataclass
 class _Record:
-    s: float
-    grip: float
-    q: np.ndarray
+    psi: float                # controlled mean flexion (rad)
+    s: float                  # moment scale (N·m)
+    grip: float               # |Σ t_N n| (N)
+    z: np.ndarray             # [q; s]
     history: ContactHistory
     cstate: object
 
+    @property
+    def q(self):
+        return self.z[:-1]
+
+
+class _TargetPassed(Exception):
+    """Raised from the step callback to stop a ramp once the grip exceeds the target."""
+
 
 class _Runner:
-    """Follows the moment path, keeping every converged state and all statistics."""
+    """Follows the flexion-controlled path, keeping every converged state and all statistics."""
 
     def __init__(self, setup: PreloadSetup):
         self.setup = setup
-        self.solver = with_line_search(make_linear_solver(setup.params.backend),
-                                       setup.problem)
+        self.solver = make_linear_solver(setup.params.backend)
+        self.control = FlexionControl(setup.problem)
         self.records: list[_Record] = []
         self.history: list = []
         self.stats = {"iterations": 0, "steps": 0, "cutbacks": 0}
         self.t0 = time.perf_counter()
         prob = setup.problem
         prob.contact.history = _initial_history(prob.contact)
-        self.origin = _Record(0.0, 0.0, np.zeros(setup.T.shape[1]), prob.contact.history,
-                              prob.contact_state(np.zeros(setup.T.shape[1]), 0.0))
+        n_q = setup.T.shape[1]
+        self.origin = _Record(0.0, 0.0, 0.0, np.zeros(n_q + 1), prob.contact.history,
+                              prob.contact_state(np.zeros(n_q), 0.0))
 
     def _state(self, rec: _Record) -> PreloadState:
         self.stats["wall"] = time.perf_counter() - self.t0
         return _make_state(self.setup, rec.q, rec.s, rec.cstate, rec.history, self.stats,
                            self.history)
 
-    def advance(self, start: _Record, s_to: float) -> _Record:
-        """Solve from the converged ``start`` to s = s_to; returns the final record."""
-        prob = self.setup.problem
-        s_from = start.s if start.s > 0 else self.setup.params.start_moment_Nm
-        prob.path = (s_from, s_to)
+    def advance(self, start: _Record, psi_to: float, stop_above: float | None = None,
+                keep: bool = True) -> _Record:
+        """Solve from the converged ``start`` to mean flexion ψ = psi_to (rad); every converged
+        step is recorded (``keep``). With ``stop_above`` the ramp ends at the first step whose
+        grip exceeds it. Returns the last record."""
+        prob, ctl, p = self.setup.problem, self.control, self.setup.params
+        ctl.psi_path = (start.psi, float(psi_to))
         prob.set_history(start.history)
+        span = abs(psi_to - start.psi)
+        opts = replace(p.newton, initial_step=min(1.0, p.flexion_step_rad / span),
+                       max_step=min(1.0, p.max_flexion_step_rad / span),
+                       min_step=min(p.newton.min_step, 1e-5 / span))
+        last = [start]
 
         def on_step(cs: ConvergedState):
-            if cs.load_factor < 1.0 - 1e-12:   # mid-release states still hold k_s forces
-                return
             st = prob.accepted_contact_state
             fN = (st.normal_force[:, None] * st.normal).sum(axis=0)
-            self.records.append(_Record(prob.moment_scale(cs.load_factor),
-                                        float(np.linalg.norm(fN)), np.array(cs.u),
-                                        cs.problem_history, st))
+            rec = _Record(ctl.psi(cs.load_factor), float(cs.u[-1]), float(np.linalg.norm(fN)),
+                          np.array(cs.u), cs.problem_history, st)
+            last[0] = rec
+            if keep:
+                self.records.append(rec)
+            log.info("ψ %.4f rad: s %.4g N·m, grip %.3f N, %d nodes in contact, %.0f s",
+                     rec.psi, rec.s, rec.grip, int(np.sum(st.status != OPEN)),
+                     time.perf_counter() - self.t0)
+            if stop_above is not None and rec.grip > stop_above:
+                raise _TargetPassed
 
-        n0 = len(self.records)
-        opts = self.setup.params.newton
         try:
-            prob.stab_mode, prob.anchor = "follow", np.array(start.q)
-            prob.previous_anchor = None
-            res = solve_load_path(prob, start.q, 0.0, 1.0, opts,
-                                  linear_solver=self.solver, on_step=None)
-            self._absorb(res.history, s_from, s_to, "ramp")
+            res = solve_load_path(ctl, start.z, 0.0, 1.0, opts, linear_solver=self.solver,
+                                  on_step=on_step)
+            self._absorb(res.history, start.psi, psi_to)
             self.stats["steps"] += res.n_steps
             self.stats["cutbacks"] += res.n_cutbacks
-            # release the stabilisation at s = s_to (anchor = the state before the last step)
-            prob.path = (s_to, s_to)
-            prob.anchor = prob.previous_anchor if prob.previous_anchor is not None \
-                else np.array(start.q)
-            prob.stab_mode = "release"
-            rel = solve_load_path(prob, res.u, 0.0, 1.0, replace(opts, initial_step=1.0),
-                                  linear_solver=self.solver, on_step=on_step)
-            self._absorb(rel.history, s_to, s_to, "release")
-            self.stats["steps"] += rel.n_steps
-            self.stats["cutbacks"] += rel.n_cutbacks
+        except _TargetPassed:
+            self.stats["steps"] += 1
         except PreloadDivergedError as exc:
-            self._absorb(exc.history, s_from, s_to, prob.stab_mode)
-            last = self.records[-1] if len(self.records) > n0 else start
-            prob.stab_mode = "off"
+            self._absorb(exc.history, start.psi, psi_to)
+            rec = last[0]
             raise GripPreloadError(
-                f"grip preload diverged between s = {s_from:.4g} and {s_to:.4g} N·m: "
+                f"grip preload diverged between mean flexion {start.psi:.4g} and "
+                f"{psi_to:.4g} rad (last converged {rec.psi:.4g} rad, grip {rec.grip:.4g} N): "
                 f"{exc.message}", list(self.history),
-                ConvergedState(last.q, last.s, last.history), self._state(last)) from exc
-        prob.stab_mode = "off"
-        r = self.records[-1]
-        log.info("s %.4g → %.4g N·m: grip %.3f N, %d nodes in contact, %d Newton iterations "
-                 "so far, %.0f s", s_from, s_to, r.grip, int(np.sum(r.cstate.status != OPEN)),
-                 self.stats["iterations"], time.perf_counter() - self.t0)
-        return r
+                ConvergedState(rec.z, rec.psi, rec.history), self._state(rec)) from exc
+        return last[0]
 
-    def _absorb(self, hist, s_from, s_to, phase):
+    def _absorb(self, hist, psi_from, psi_to):
         for h in hist:
-            h = dict(h, path=(s_from, s_to), phase=phase)
+            h = dict(h, path_rad=(psi_from, psi_to))
             self.history.append(h)
             self.stats["iterations"] += int(h.get("iterations", 0))
 
@@ -878,93 +898,92 @@ def _initial_history(cc: CylinderContact) -> ContactHistory:
     return ContactHistory(np.zeros(len(cc.X)), np.array(cc.X, dtype=float))
 
 
-def solve_moment(setup: PreloadSetup, moment_scale_Nm: float) -> PreloadState:
-    """The grip at a given moment scale s (N·m; M_j = s r_j), ramped geometrically from
-    ``params.start_moment_Nm``. Raises GripPreloadError on divergence."""
-    if not moment_scale_Nm > setup.params.start_moment_Nm:
-        raise ValueError(f"moment scale {moment_scale_Nm} N·m must exceed the ramp start "
-                         f"{setup.params.start_moment_Nm} N·m")
+def solve_flexion(setup: PreloadSetup, mean_flexion_rad: float) -> PreloadState:
+    """The grip at a prescribed moment-weighted mean flexion ψ (rad), ramped from the
+    undeformed pose. Raises GripPreloadError on divergence."""
+    if not 0 < mean_flexion_rad <= setup.params.max_flexion_rad:
+        raise ValueError(f"mean flexion {mean_flexion_rad} rad must be in "
+                         f"(0, {setup.params.max_flexion_rad}] rad (max_flexion_rad)")
     run = _Runner(setup)
-    rec = run.advance(run.origin, float(moment_scale_Nm))
-    return run._state(rec)
+    return run._state(run.advance(run.origin, float(mean_flexion_rad)))
 
 
 def preload_to_grip(setup: PreloadSetup, grip_N: float) -> PreloadState:
     """The static grip whose grip force (|Σ t_N n|, N) is within ``params.grip_rtol`` of
-    ``grip_N`` ∈ [10, 60] N, by a root search on the moment scale (module docstring).
+    ``grip_N`` ∈ [10, 60] N (module docstring). See ``preload_to_grips``."""
+    return preload_to_grips(setup, [grip_N])[0]
 
-    Raises ValueError for a target outside [10, 60] N, GripNotReachedError when the moment
-    cap is hit or the search exhausts its budget, GripPreloadError when a load step diverges;
-    both carry the history and the last converged state.
+
+def preload_to_grips(setup: PreloadSetup, grips_N: Sequence[float],
+                     on_level=None) -> list[PreloadState]:
+    """Static grips at several targets (each in [10, 60] N, within ``params.grip_rtol``) from
+    one monotone flexion ramp.
+
+    The ramp raises ψ until the grip passes the largest target (or ψ hits
+    ``max_flexion_rad``); each target is then refined by Illinois regula falsi on G(ψ), every
+    trial restarting from the ramp's converged state just below the target (a monotone
+    loading path for the friction history). The ramp itself does not depend on which targets
+    are asked for, so each level's state is the same whether computed alone or with others.
+
+    ``on_level(grip_N, state)`` is called as soon as a level is found (so a caller can store
+    it before the next level's search, which may fail).
+
+    Raises ValueError for a target outside [10, 60] N, GripNotReachedError when ψ reaches its
+    cap or the search exhausts its budget, GripPreloadError when a step diverges; both carry
+    the history and the last converged state.
     """
-    target = check_grip_target(grip_N)
+    targets = [check_grip_target(g) for g in grips_N]
     p = setup.params
     run = _Runner(setup)
     tol = p.grip_rtol
 
-    def done(rec):
-        return abs(rec.grip / target - 1.0) <= tol
-
-    def fail(msg):
-        best = run.records[-1] if run.records else run.origin
+    def fail(msg, best):
         raise GripNotReachedError(msg, list(run.history),
-                                  ConvergedState(best.q, best.s, best.history), run._state(best))
+                                  ConvergedState(best.z, best.psi, best.history),
+                                  run._state(best))
 
-    # 1) ramp to a probe moment, then extrapolate log G(log s) until the target is bracketed
-    rec = run.advance(run.origin, min(p.probe_moment_Nm, p.max_moment_Nm))
-    while rec.grip < target:
-        if rec.s >= p.max_moment_Nm * (1 - 1e-12):
-            fail(f"grip target {target:g} N not reached: {rec.grip:.4g} N at the moment cap "
-                 f"s = {p.max_moment_Nm:g} N·m")
-        pts = [r for r in run.records if r.grip > 0]
-        k = 1.0
-        if len(pts) >= 2 and pts[-1].s > pts[-2].s and pts[-2].grip > 0:
-            k = math.log(pts[-1].grip / pts[-2].grip) / math.log(pts[-1].s / pts[-2].s)
-            k = float(np.clip(k, 0.5, 3.0))
-        g = max(rec.grip, 1e-6 * target)
-        s_next = min(rec.s * (target / g) ** (1.0 / k) * 1.05, p.max_moment_Nm, rec.s * 100)
-        rec = run.advance(rec, s_next)
-    hit = [r for r in run.records if done(r)]
+    out = {}
+    rec = run.origin
+    for target in sorted(set(targets)):
+        # continue the one ramp until it passes this target, then refine from below it
+        if rec.grip <= target * (1 + tol):
+            rec = run.advance(rec, p.max_flexion_rad, stop_above=target * (1 + tol))
+            if rec.grip < target * (1 - tol):
+                fail(f"grip target {target:g} N not reached: {rec.grip:.4g} N at the "
+                     f"mean-flexion cap {p.max_flexion_rad:g} rad (max_flexion_rad)", rec)
+        out[target] = run._state(_refine(run, list(run.records), target, tol, fail))
+        if on_level is not None:
+            on_level(target, out[target])
+    return [out[t] for t in targets]
+
+
+def _refine(run: _Runner, ramp: list, target: float, tol: float, fail) -> _Record:
+    """Illinois regula falsi on y(ψ) = G(ψ) − G_t between the ramp's bracketing states."""
+    def done(r):
+        return abs(r.grip / target - 1.0) <= tol
+
+    hit = [r for r in ramp if done(r)]
     if hit:
-        return run._state(hit[-1])
-
-    # 2) Illinois regula falsi in y(x) = log(G/G_t), x = log s, always restarting from the
-    #    converged state just below the target (a monotone loading path for the friction)
-    def bracket():
-        below = [r for r in run.records if 0 < r.grip < target]
-        above = [r for r in run.records if r.grip >= target]
-        lo = max(below, key=lambda r: r.s) if below else None
-        return lo, min(above, key=lambda r: r.s)
-
-    def y(r):
-        return math.log(r.grip / target)
-
-    lo, hi = bracket()
-    if lo is None:
-        fail(f"grip target {target:g} N: no converged state below the target to refine from")
-    y_lo, y_hi, kept = y(lo), y(hi), None
-    for _ in range(p.max_root_iterations):
-        x_lo, x_hi = math.log(lo.s), math.log(hi.s)
-        x = x_lo - y_lo * (x_hi - x_lo) / (y_hi - y_lo)
-        # stay strictly inside the bracket (a secant point on an end gains nothing)
-        x = min(max(x, x_lo + 0.01 * (x_hi - x_lo)), x_hi - 0.01 * (x_hi - x_lo))
-        new = run.advance(lo, math.exp(x))
+        return hit[0]
+    below = [r for r in ramp if r.grip < target]
+    above = [r for r in ramp if r.grip >= target]
+    lo = max(below, key=lambda r: r.psi) if below else run.origin
+    hi = min(above, key=lambda r: r.psi)
+    y_lo, y_hi, kept = lo.grip - target, hi.grip - target, None
+    for _ in range(run.setup.params.max_root_iterations):
+        x = lo.psi - y_lo * (hi.psi - lo.psi) / (y_hi - y_lo)
+        x = min(max(x, lo.psi + 0.01 * (hi.psi - lo.psi)), hi.psi - 0.01 * (hi.psi - lo.psi))
+        base = max([r for r in ramp if r.psi <= x], key=lambda r: r.psi, default=run.origin)
+        new = run.advance(base, x, keep=False)
         if done(new):
-            return run._state(new)
-        lo2, hi2 = bracket()
-        lo_moved, hi_moved = lo2 is not lo, hi2 is not hi
-        if lo_moved and hi_moved:
-            lo, hi, kept = lo2, hi2, None
-            y_lo, y_hi = y(lo), y(hi)
-        elif hi_moved:      # lower end kept: halve its value if it was kept last time too
-            hi, y_hi = hi2, y(hi2)
-            y_lo = 0.5 * y_lo if kept == "lo" else y_lo
-            kept = "lo"
-        elif lo_moved:
-            lo, y_lo = lo2, y(lo2)
+            return new
+        if new.grip < target:
+            lo, y_lo = new, new.grip - target
             y_hi = 0.5 * y_hi if kept == "hi" else y_hi
             kept = "hi"
         else:
-            break
+            hi, y_hi = new, new.grip - target
+            y_lo = 0.5 * y_lo if kept == "lo" else y_lo
+            kept = "lo"
     fail(f"grip root search did not reach {target:g} N within {tol:.1%} in "
-         f"{p.max_root_iterations} iterations")
+         f"{run.setup.params.max_root_iterations} iterations (last {new.grip:.4g} N)", new)

@@ -237,35 +237,58 @@ def _fe_params(config: Config):
             ContactParams.from_covering(config.materials.covering))
 
 
-def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: StageCache):
-    """The moment-driven static grip at ``grip_N`` (stage 1 of the paper), cached per grip level
-    under a hash of everything it depends on; a failure leaves other levels' entries alone."""
-    from fe_core.preload import PreloadParams, PreloadState, build_preload, preload_to_grip
-
+def _preload_path(config: Config, mesh, preset: str, grip_N: float, cache: StageCache):
     key = stage_key("preload", dataclasses.asdict(config), preset, float(grip_N),
                     mesh.content_hash())
-    path = cache.root / "preload" / f"preload_{grip_label(grip_N)}N_{key}.npz"
+    return cache.root / "preload" / f"preload_{grip_label(grip_N)}N_{key}.npz"
+
+
+def _load_preload(path):
+    from fe_core.preload import PreloadState
+    try:
+        return PreloadState.load(path)
+    except Exception as exc:  # never return a state we cannot trust
+        from fingervib.cache import CacheCorruptError
+        raise CacheCorruptError(f"preload cache {path} cannot be read ({exc}); delete it to "
+                                f"recompute this grip level — other levels are untouched") from None
+
+
+def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: StageCache,
+                  also: tuple = ()):
+    """The moment-driven static grip at ``grip_N`` (stage 1 of the paper), cached per grip level
+    under a hash of everything it depends on.
+
+    ``also``: other grip levels to compute in the same flexion ramp if they are not cached yet
+    (``fe_core.preload.preload_to_grips``: one ramp serves every level, and each level's state
+    does not depend on which others were asked for). Each level is saved as soon as the ramp
+    has it; a failure leaves other levels' entries alone.
+    """
+    from fe_core.preload import PreloadParams, build_preload, preload_to_grips
+
+    path = _preload_path(config, mesh, preset, grip_N, cache)
     if path.exists():
-        try:
-            return PreloadState.load(path)
-        except Exception as exc:  # never return a state we cannot trust
-            from fingervib.cache import CacheCorruptError
-            raise CacheCorruptError(f"preload cache {path} cannot be read ({exc}); delete it to "
-                                    f"recompute this grip level — other levels are untouched") from None
+        return _load_preload(path)
+    levels = sorted({float(grip_N)} | {float(g) for g in also
+                                       if not _preload_path(config, mesh, preset, g,
+                                                            cache).exists()})
     materials, palm, joints, contact = _fe_params(config)
     params = PreloadParams(moment_ratio=tuple(config.grip.moment_ratio_dip_pip_mcp),
                            friction_coefficient=config.contact.friction_coefficient,
                            backend=config.solver.backend)
-    log(f"preload {grip_label(grip_N)} N ({preset}) ...")
+    log(f"preload {', '.join(grip_label(g) for g in levels)} N ({preset}, one flexion ramp) ...")
     setup = build_preload(mesh, materials, palm, joints, contact, params)
-    state = preload_to_grip(setup, float(grip_N))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    state.save(path)
-    log(f"preload {grip_label(grip_N)} N: grip {state.grip_force_N:.3f} N, max pressure "
-        + "/".join(f"{p / 1e3:.1f}" for p in state.max_contact_pressure_Pa)
-        + f" kPa, max compressive log strain {state.max_compressive_log_strain:.3f}, "
-        f"{state.newton_iterations} Newton iterations, {state.wall_time_s:.0f} s")
-    return state
+
+    def store(g, state):
+        p = _preload_path(config, mesh, preset, g, cache)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        state.save(p)
+        log(f"preload {grip_label(g)} N: grip {state.grip_force_N:.3f} N, max pressure "
+            + "/".join(f"{x / 1e3:.1f}" for x in state.max_contact_pressure_Pa)
+            + f" kPa, max compressive log strain {state.max_compressive_log_strain:.3f}, "
+            f"{state.newton_iterations} Newton iterations, {state.wall_time_s:.0f} s")
+
+    states = preload_to_grips(setup, levels, on_level=store)
+    return states[levels.index(float(grip_N))]
 
 
 def preload_summary(state) -> dict:
@@ -292,7 +315,8 @@ def model_factory_for(config: Config, mesh, preset: str, grip_N: float,
     from fe_core.linearise import linearise
 
     def build():
-        state = preload_stage(config, mesh, preset, grip_N, cache)
+        state = preload_stage(config, mesh, preset, grip_N, cache,
+                              also=tuple(config.grip.levels_N))
         materials, palm, joints, contact = _fe_params(config)
         model = linearise(state, mesh, materials, palm, joints, contact)
         model.meta["contact_model"] = "linearised about the moment-driven preload (sticking contact)"
@@ -580,8 +604,9 @@ def cli_preload(config: Config, args) -> int:
     cache = StageCache(_cache_dir(args))
     mesh = mesh_stage(config, args.preset, _cache_dir(args))
     entries = {}
-    for g in _grips(config, args):
-        state = preload_stage(config, mesh, args.preset, g, cache)
+    grips = _grips(config, args)
+    for g in grips:
+        state = preload_stage(config, mesh, args.preset, g, cache, also=tuple(grips))
         write_preload_outputs(args.out, mesh, state, g)
         entries[grip_label(g)] = preload_summary(state)
     merge_summary(Path(args.out) / "summary.json", {"preset": args.preset, "preload": entries})

@@ -11,21 +11,3 @@ import os
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 os.environ.setdefault("MPLBACKEND", "Agg")
-
-
-import pytest  # noqa: E402
-
-# Tests that need a full moment-driven preload of the finger (the root search to a grip target).
-# Measured in session 1: their fixtures took > 15 min on the coarse mesh and errored, so they
-# would sink the ~20 min suite. They run with FINGERVIB_PRELOAD_TESTS=1 (issue 4 is open).
-_FULL_PRELOAD_FIXTURES = {"preloaded", "grip_model"}
-
-
-def pytest_collection_modifyitems(config, items):
-    if os.environ.get("FINGERVIB_PRELOAD_TESTS") == "1":
-        return
-    skip = pytest.mark.skip(reason="needs a full finger preload (>15 min, not converging yet: "
-                                   "issue 4); set FINGERVIB_PRELOAD_TESTS=1 to run")
-    for item in items:
-        if _FULL_PRELOAD_FIXTURES & set(getattr(item, "fixturenames", ())):
-            item.add_marker(skip)

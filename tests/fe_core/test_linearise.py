@@ -9,12 +9,12 @@ from fe_core.harmonic import solve_harmonic, transmissibility
 from fe_core.linearise import linearise
 from fe_core.mesh import MeshSpec, cached_mesh
 from fe_core.model import build_linear_model
-from fe_core.preload import build_preload, solve_moment, zero_state
+from fe_core.preload import build_preload, solve_flexion, zero_state
 from fe_core.solvers import is_symmetric
 from fingervib.config import load_config
 
 TEST_SPEC = MeshSpec(h_m=0.006, nail_h_m=0.004, core_circle_divisions=4)
-MOMENT_SCALE_NM = 0.05  # M = 0.05/0.10/0.15 N·m: a few N of grip on this mesh
+MEAN_FLEXION_RAD = 0.03  # measured: ~0.13 N of grip, ~30 nodes in contact on this mesh
 
 
 @pytest.fixture(scope="module")
@@ -70,7 +70,7 @@ def _negative_eigenvalues(A) -> int:
 
 @pytest.fixture(scope="module")
 def grip_model(mesh, materials, setup):
-    st = solve_moment(setup, MOMENT_SCALE_NM)
+    st = solve_flexion(setup, MEAN_FLEXION_RAD)
     return st, linearise(st, mesh, materials)
 
 

@@ -122,14 +122,24 @@ def test_no_penetration_beyond_tolerance_and_valid_contact_state(preloaded):
     # Coulomb: |f_T| ≤ μ t_N, with equality on slipping nodes
     ft = np.linalg.norm(st.contact_tangential_force_N, axis=1)
     assert np.all(ft <= 0.3 * st.contact_normal_force_N * (1 + 1e-9) + 1e-15)
+    # regularised Coulomb (fe_core.contact): slipping nodes (|g_T| > δ) carry ≥ μ t_N/√2
     sl = st.contact_status == SLIP
-    np.testing.assert_allclose(ft[sl], 0.3 * st.contact_normal_force_N[sl], rtol=1e-8)
+    assert np.all(ft[sl] >= 0.3 * st.contact_normal_force_N[sl] / np.sqrt(2) * (1 - 1e-9))
 
 
-def test_joint_rotations_small_and_strain_reported(preloaded):
-    """The linear (small-rotation) end-face coupling is acceptable: |θ| ≲ 0.1 rad."""
+def test_end_faces_move_rigidly_at_the_preload(preloaded, setup):
+    """Finite rotations: every coupled end face keeps its shape at the preloaded state (the
+    small-rotation map would stretch it by ~θ²/2), and the strain outputs are consistent."""
     st = preloaded
-    assert st.max_joint_rotation_rad < 0.1
+    assert st.max_joint_rotation_rad > 0.01          # the phalanges really rotate
+    X = np.asarray(setup.basis.doflocs).T            # scalar P2 DOF locations (N_P2, 3)
+    u = st.displacement_m.reshape(-1, 3)
+    for dofs, comp, d, A in setup.problem.rotations.faces:
+        nodes = np.unique(dofs // 3)
+        x0, x1 = X[nodes], X[nodes] + u[nodes]
+        d0 = np.linalg.norm(x0[:, None] - x0[None], axis=2)
+        d1 = np.linalg.norm(x1[:, None] - x1[None], axis=2)
+        assert np.abs(d1 - d0).max() <= 1e-12 * d0.max()
     assert st.max_compressive_log_strain > 0
     assert st.max_compressive_log_strain == pytest.approx(
         max(st.max_compressive_log_strain_per_segment))
@@ -169,15 +179,17 @@ def test_tiny_step_budget_raises_named_error_with_history(mesh, materials):
 
 
 def test_unreachable_target_raises_with_last_state(mesh, materials):
-    # a moment cap far below first contact (the joint springs alone would need s ≈ 7e-6 N·m
-    # to swing the finger through its 0.05 mm gap): the ramp converges, the grip stays 0
-    params = PreloadParams(start_moment_Nm=1e-7, max_moment_Nm=2e-7, probe_moment_Nm=2e-7)
+    # a mean-flexion cap just past first contact (measured: ~0.004 N of grip at 0.004 rad):
+    # the ramp converges, the grip stays far below the target
+    params = PreloadParams(flexion_step_rad=0.002, max_flexion_step_rad=0.002,
+                           max_flexion_rad=0.004)
     s = build_preload(mesh, materials, params=params)
     with pytest.raises(GripNotReachedError) as e:
         preload_to_grip(s, 60.0)
     err = e.value
-    assert "60" in str(err) and len(err.history) > 0
+    assert "60" in str(err) and "0.004 rad" in str(err) and len(err.history) > 0
     st = err.last_preload_state
-    assert isinstance(st, PreloadState) and st.grip_force_N < 60.0
-    assert math.isclose(st.moment_scale_Nm, 2e-7, rel_tol=1e-9)
+    assert isinstance(st, PreloadState) and 0 < st.grip_force_N < 1.0
+    assert math.isclose(st.mean_flexion_rad, 0.004, rel_tol=1e-9)
+    assert st.moment_scale_Nm > 0
     assert isinstance(err.last_converged_state.u, np.ndarray)
