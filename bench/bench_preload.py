@@ -24,7 +24,8 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fe_core.mesh import MESH_PRESETS, cached_mesh  # noqa: E402
-from fe_core.preload import GripPreloadError, build_preload, preload_to_grips  # noqa: E402
+from fe_core.preload import (GRIP_RANGE_N, GripPreloadError, build_preload,  # noqa: E402
+                             preload_to_grips)
 from fe_core.solvers import resolve_backend  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
 
@@ -34,6 +35,9 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="coarse", choices=sorted(MESH_PRESETS))
     ap.add_argument("--grips", type=float, nargs="+", default=[15.0, 30.0, 50.0])
     ap.add_argument("--harmonic", action="store_true")
+    ap.add_argument("--grip-range", type=float, nargs=2, default=list(GRIP_RANGE_N),
+                    help="accepted targets (N); the paper's [10, 60] by default, wider to map "
+                         "the trends below 10 N")
     ap.add_argument("--n-freq", type=int, default=60)
     ap.add_argument("--cache", default=".cache/bench_preload")
     ap.add_argument("--out", default=".cache/bench_preload")
@@ -44,7 +48,9 @@ def main(argv=None) -> int:
     cfg = load_config()
     mats = cfg.materials.as_dict()
     mesh = cached_mesh(cfg.geometry, MESH_PRESETS[args.preset], args.cache)
-    setup = build_preload(mesh, mats)
+    from fe_core.preload import PreloadParams
+    setup = build_preload(mesh, mats, params=PreloadParams(
+        moment_ratio=tuple(cfg.grip.moment_ratio_dip_pip_mcp)))
     print(f"preset {args.preset}: {mesh.n_nodes} nodes, {mesh.n_tets} tets, "
           f"{setup.T.shape[1]} unknowns, {len(setup.problem.contact.X)} contact candidates, "
           f"backend {resolve_backend(setup.params.backend)}, load {os.getloadavg()[0]:.2f}")
@@ -64,15 +70,17 @@ def main(argv=None) -> int:
             lin = linearise(st, mesh, mats)
             f = np.geomspace(10.0, 5000.0, args.n_freq)
             fr = solve_harmonic(lin, f, progress=False)
-            row["res"] = {s: resonance_and_peak(f, transmissibility(fr.point(s), np.ones(3)))
-                          for s in ("distal", "middle", "proximal")}
+            T = {s: transmissibility(fr.point(s), np.ones(3)) for s in ("distal", "middle",
+                                                                          "proximal")}
+            row["res"] = {s: resonance_and_peak(f, T[s]) for s in T}
+            row["T10"] = {s: float(T[s][0]) for s in T}
             row["t_harm"] = time.perf_counter() - t1
         rows.append(row)
         print(f"{G:5.1f} N done after {st.wall_time_s:.0f} s of ramp", flush=True)
 
     t0 = time.perf_counter()
     try:
-        preload_to_grips(setup, args.grips, on_level=level)
+        preload_to_grips(setup, args.grips, on_level=level, grip_range=tuple(args.grip_range))
     except GripPreloadError as exc:
         print(f"FAILED after {time.perf_counter() - t0:.0f} s: {exc.message}")
 
@@ -91,7 +99,8 @@ def main(argv=None) -> int:
         print("\n target  resonance Hz / peak T: distal, middle, proximal   (harmonic s)")
         for r in rows:
             txt = ", ".join(f"{fr_:.0f} Hz / {tp:.2f}" for fr_, tp in r["res"].values())
-            print(f"{r['G']:7.1f}  {txt}   ({r['t_harm']:.0f} s)")
+            t10 = "/".join(f"{v:.2f}" for v in r["T10"].values())
+            print(f"{r['G']:7.1f}  {txt}   T(10 Hz) {t10}   ({r['t_harm']:.0f} s)")
     print(f"load average at end {os.getloadavg()[0]:.2f}")
     return 0
 

@@ -116,18 +116,20 @@ def preloaded_fe(mesh, materials: Mapping, displacement_m: np.ndarray,
             else:
                 K_el = K_el + r.tangent_iso
         elif isinstance(m, LinearElastic):
-            # the reference stiffness exactly as fe_core.assembly builds it (its 'mean' rule
-            # integrates the volumetric part of *every* group with one point) plus the change
-            # of the static stage's tangent (SVK, neo-Hookean for HCT) from u = 0 to u*
-            # (initial stress, large rotation, finite strain); equal to fe_core.model's
-            # stiffness at zero preload
-            law = static_law(name, m)   # the preload's law (SVK, or neo-Hookean for HCT)
-            form = "displacement"
-            grp = element_group(sbasis, law, idx, formulation=form, name=name)
-            K_el = K_el + fe.groups[name].K
+            # at a deformed state: the consistent tangent of the static stage's law (SVK, or
+            # neo-Hookean for HCT), integrated fully as the preload does. Why not "reference
+            # stiffness + (tangent(u*) − tangent(0))": the reference one integrates the
+            # volumetric part with one point (fe_core.assembly's 'mean'), and that difference
+            # is not rotated with the phalanx — measured at a 2 N grip (bone rotated ~0.5 rad):
+            # 81 negative eigenvalues of the static stiffness, 0 with the full tangent.
+            # At u = 0 the linear model's operator is kept, so the zero-preload linearisation
+            # equals fe_core.model exactly (they differ only by the bone/HCT volumetric rule).
+            law = static_law(name, m)
+            grp = element_group(sbasis, law, idx, formulation="displacement", name=name)
             if np.any(u[grp.dofs] != 0.0):
-                K_el = K_el + (group_response(grp, u, need_tangent=True).tangent
-                               - group_response(grp, np.zeros(n), need_tangent=True).tangent)
+                K_el = K_el + group_response(grp, u, need_tangent=True).tangent
+            else:
+                K_el = K_el + fe.groups[name].K
         else:
             raise TypeError(f"group {name!r}: unsupported material {type(m).__name__}")
     return dataclasses.replace(fe, K_elastic=sp.csr_matrix(K_el), K_vol=sp.csr_matrix(K_vol),

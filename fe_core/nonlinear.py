@@ -261,7 +261,8 @@ def solve_load_path(problem, u0: np.ndarray, load_factor_start: float = 0.0,
     """Follow the load factor from start to end with adaptive increments and cutbacks.
 
     ``stations``: load factors that must be hit exactly (e.g. the grip levels 15, 30, 50 N);
-    ``on_step`` is called with every accepted state (e.g. to store intermediate preloads).
+    ``on_step`` is called with every accepted state (e.g. to store intermediate preloads); if
+    it returns True the path ends there (the result holds that state and the full history).
     """
     get_h = getattr(problem, "get_history", lambda: None)
     set_h = getattr(problem, "set_history", lambda h: None)
@@ -323,8 +324,8 @@ def solve_load_path(problem, u0: np.ndarray, load_factor_start: float = 0.0,
             if commit is not None:
                 commit(u, lf_new)
             prev, last = last, ConvergedState(u, lf_new, get_h())
-            if on_step is not None:
-                on_step(last)
+            if on_step is not None and on_step(last):   # the caller asks to stop here
+                return SolveResult(last.u, last.load_factor, history, step, cutbacks)
             if n_it <= opts.easy_iterations:
                 dl = min(dl * opts.grow, dl_max)
     return SolveResult(last.u, last.load_factor, history, step, cutbacks)

@@ -20,11 +20,12 @@ elimination, DIP/PIP hinges, MCP universal joint on the palm mass M)::
   two K_L links to the handle axis (handle fixed in the static stage), all linear.
 - Joint moments M_j = s r_j (N·m) about the flexion axes (0, 0, −1) (positive flexes toward
   the handle), the generalised forces of the relative flexion angles φ_j; r = (r_dip, r_pip,
-  r_mcp) is a constant ratio (default 1:2:3, ``fingervib.config`` ``moment_ratio_dip_pip_mcp``)
-  and s (N·m per unit ratio, so M_dip = s r_dip) is ramped geometrically (Fig. 3: proportional
-  loading at a constant ratio).
+  r_mcp) is a constant ratio (default 0.3:1:3, ``fingervib.config`` ``moment_ratio_dip_pip_mcp``)
+  and s (N·m per unit ratio, so M_dip = s r_dip) grows with the controlled flexion (Fig. 3:
+  proportional loading at a constant ratio; see "Load control" below).
 - f_c: skin nodes against the covered handle, an analytic cylinder of radius R_handle +
-  t_covering about the z axis (``fe_core.contact``), Coulomb friction μ = 0.3 with stick/slip.
+  t_covering about the z axis (``fe_core.contact``): the covering's Winkler layer with a C¹
+  onset, regularised Coulomb friction μ = 0.3 (elastic slip δ = 20 µm).
 
 The covering as the compliant contact surface
 ---------------------------------------------
@@ -159,6 +160,9 @@ class PreloadParams:
     candidate_gap_m      skin nodes with an initial gap below this (and facing the handle,
                          cosine ≥ candidate_min_cos) are contact candidates; wider than the
                          mesh's 'contact' set because the compressed tissue bulges sideways
+                         and the curling finger rolls (measured: 4 mm / cos ≥ 0.3 let a node
+                         0.6 mm into the handle at 5 N; every state's
+                         ``uncovered_min_gap_m`` is checked)
     finite_rotations     exact rigid motion of the end faces (``fe_core.finite_rotation``);
                          False: the linear coupling (only for small-rotation checks)
     flexion_step_rad     first increment of the controlled mean flexion ψ (rad)
@@ -167,14 +171,14 @@ class PreloadParams:
     grip_rtol            root-search tolerance on the grip force (0.5 %)
     backend              linear solver for Newton (``fe_core.solvers.factorize``)
     """
-    moment_ratio: tuple[float, float, float] = (1.0, 2.0, 3.0)
+    moment_ratio: tuple[float, float, float] = (0.3, 1.0, 3.0)  # fingervib/default.toml
     friction_coefficient: float = 0.3
     penalty_factor: float = 1.0
     contact_onset_m: float = 2e-5
     elastic_slip_m: float = 2e-5
     penetration_tol: float = 0.1
-    candidate_gap_m: float = 0.004
-    candidate_min_cos: float = 0.3
+    candidate_gap_m: float = 0.012
+    candidate_min_cos: float = -1.0
     finite_rotations: bool = True
     flexion_step_rad: float = 0.004
     max_flexion_step_rad: float = 0.02
@@ -216,13 +220,15 @@ class GripNotReachedError(GripPreloadError):
     root search did not meet the tolerance in its iteration budget)."""
 
 
-def check_grip_target(grip_N) -> float:
-    """The target grip (N) if in [10, 60] N, else ValueError naming the value and range."""
+def check_grip_target(grip_N, grip_range=GRIP_RANGE_N) -> float:
+    """The target grip (N) if in ``grip_range`` ([10, 60] N), else ValueError naming the value
+    and the range."""
+    lo, hi = grip_range
     ok = (isinstance(grip_N, (int, float, np.floating)) and not isinstance(grip_N, bool)
-          and math.isfinite(grip_N) and GRIP_RANGE_N[0] <= grip_N <= GRIP_RANGE_N[1])
+          and math.isfinite(grip_N) and lo <= grip_N <= hi)
     if not ok:
         raise ValueError(f"grip target {grip_N!r} N is outside the accepted range "
-                         f"[{GRIP_RANGE_N[0]:g}, {GRIP_RANGE_N[1]:g}] N")
+                         f"[{lo:g}, {hi:g}] N")
     return float(grip_N)
 
 
@@ -638,6 +644,8 @@ class PreloadState:
     n_cutbacks: int
     wall_time_s: float
     history: tuple = ()
+    uncovered_min_gap_m: float = float("inf")  # smallest gap of skin nodes outside the
+                                               # contact candidates (must stay > 0)
     flexion_rad: tuple = ()             # relative flexion φ_dip, φ_pip, φ_mcp
     mean_flexion_rad: float = 0.0       # the controlled ψ = Σ r_j φ_j / Σ r_j
 
@@ -785,7 +793,22 @@ def _make_state(setup: PreloadSetup, q: np.ndarray, s: float, cstate, history: C
         newton_iterations=int(stats.get("iterations", 0)), n_steps=int(stats.get("steps", 0)),
         n_cutbacks=int(stats.get("cutbacks", 0)), wall_time_s=float(stats.get("wall", 0.0)),
         history=_clean_history(hist), flexion_rad=phi,
+        uncovered_min_gap_m=_uncovered_min_gap(setup, u),
         mean_flexion_rad=float(np.dot(r, phi) / r.sum()))
+
+
+def _uncovered_min_gap(setup: PreloadSetup, u: np.ndarray) -> float:
+    """Smallest gap (m) to the covered handle of the skin nodes that are *not* contact
+    candidates: they are not checked for contact, so a grip that brings one of them to the
+    surface (g ≤ 0) is invalid (``preload_to_grips`` refuses it)."""
+    mesh = setup.mesh
+    skin = np.unique(np.asarray(mesh.skin_facets)[:, :3])
+    other = np.setdiff1d(skin, setup.problem.contact.node_dofs[:, 0] // 3)
+    if other.size == 0:
+        return float("inf")
+    x = np.asarray(mesh.points, dtype=float)[other] + u.reshape(-1, 3)[other]
+    R = setup.problem.contact.params.radius_m
+    return float((np.linalg.norm(x[:, :2], axis=1) - R).min())
 
 
 def zero_state(setup: PreloadSetup) -> PreloadState:
@@ -813,10 +836,6 @@ class _Record:
     @property
     def q(self):
         return self.z[:-1]
-
-
-class _TargetPassed(Exception):
-    """Raised from the step callback to stop a ramp once the grip exceeds the target."""
 
 
 class _Runner:
@@ -866,8 +885,7 @@ class _Runner:
             log.info("ψ %.4f rad: s %.4g N·m, grip %.3f N, %d nodes in contact, %.0f s",
                      rec.psi, rec.s, rec.grip, int(np.sum(st.status != OPEN)),
                      time.perf_counter() - self.t0)
-            if stop_above is not None and rec.grip > stop_above:
-                raise _TargetPassed
+            return stop_above is not None and rec.grip > stop_above
 
         try:
             res = solve_load_path(ctl, start.z, 0.0, 1.0, opts, linear_solver=self.solver,
@@ -875,8 +893,6 @@ class _Runner:
             self._absorb(res.history, start.psi, psi_to)
             self.stats["steps"] += res.n_steps
             self.stats["cutbacks"] += res.n_cutbacks
-        except _TargetPassed:
-            self.stats["steps"] += 1
         except PreloadDivergedError as exc:
             self._absorb(exc.history, start.psi, psi_to)
             rec = last[0]
@@ -908,14 +924,15 @@ def solve_flexion(setup: PreloadSetup, mean_flexion_rad: float) -> PreloadState:
     return run._state(run.advance(run.origin, float(mean_flexion_rad)))
 
 
-def preload_to_grip(setup: PreloadSetup, grip_N: float) -> PreloadState:
+def preload_to_grip(setup: PreloadSetup, grip_N: float,
+                    grip_range=GRIP_RANGE_N) -> PreloadState:
     """The static grip whose grip force (|Σ t_N n|, N) is within ``params.grip_rtol`` of
     ``grip_N`` ∈ [10, 60] N (module docstring). See ``preload_to_grips``."""
-    return preload_to_grips(setup, [grip_N])[0]
+    return preload_to_grips(setup, [grip_N], grip_range=grip_range)[0]
 
 
 def preload_to_grips(setup: PreloadSetup, grips_N: Sequence[float],
-                     on_level=None) -> list[PreloadState]:
+                     on_level=None, grip_range=GRIP_RANGE_N) -> list[PreloadState]:
     """Static grips at several targets (each in [10, 60] N, within ``params.grip_rtol``) from
     one monotone flexion ramp.
 
@@ -925,6 +942,8 @@ def preload_to_grips(setup: PreloadSetup, grips_N: Sequence[float],
     loading path for the friction history). The ramp itself does not depend on which targets
     are asked for, so each level's state is the same whether computed alone or with others.
 
+    ``grip_range``: the accepted targets (the paper's use is [10, 60] N; tests of the root
+    search on small meshes pass a wider one).
     ``on_level(grip_N, state)`` is called as soon as a level is found (so a caller can store
     it before the next level's search, which may fail).
 
@@ -932,7 +951,7 @@ def preload_to_grips(setup: PreloadSetup, grips_N: Sequence[float],
     cap or the search exhausts its budget, GripPreloadError when a step diverges; both carry
     the history and the last converged state.
     """
-    targets = [check_grip_target(g) for g in grips_N]
+    targets = [check_grip_target(g, grip_range) for g in grips_N]
     p = setup.params
     run = _Runner(setup)
     tol = p.grip_rtol
@@ -952,6 +971,13 @@ def preload_to_grips(setup: PreloadSetup, grips_N: Sequence[float],
                 fail(f"grip target {target:g} N not reached: {rec.grip:.4g} N at the "
                      f"mean-flexion cap {p.max_flexion_rad:g} rad (max_flexion_rad)", rec)
         out[target] = run._state(_refine(run, list(run.records), target, tol, fail))
+        if out[target].uncovered_min_gap_m <= 0:
+            raise GripPreloadError(
+                f"grip {target:g} N: a skin node outside the contact candidates reached the "
+                f"handle (gap {out[target].uncovered_min_gap_m * 1e3:.3f} mm ≤ 0); widen "
+                f"candidate_gap_m ({p.candidate_gap_m} m)", list(run.history),
+                ConvergedState(np.array(out[target].q), out[target].mean_flexion_rad, None),
+                out[target])
         if on_level is not None:
             on_level(target, out[target])
     return [out[t] for t in targets]

@@ -81,7 +81,7 @@ HYPERELASTIC_GROUPS = ("soft_distal", "soft_middle", "soft_proximal", "covering"
 @dataclass(frozen=True)
 class GripConfig:
     levels_N: tuple[float, ...] = (15.0, 30.0, 50.0)
-    moment_ratio_dip_pip_mcp: tuple[float, float, float] = (1.0, 2.0, 3.0)
+    moment_ratio_dip_pip_mcp: tuple[float, float, float] = (0.3, 1.0, 3.0)
     preload: bool = False  # true: linearise about the static grip (the paper); false: undeformed pose
 
 

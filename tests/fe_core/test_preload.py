@@ -21,7 +21,10 @@ from fingervib.config import load_config
 
 # h 6 mm, nail 4 mm, 4 divisions round the thinnest bone: 1085 nodes, 4384 tets (P2 ~21k DOF)
 TEST_SPEC = MeshSpec(h_m=0.006, nail_h_m=0.004, core_circle_divisions=4)
-TARGET_N = 10.0
+# a small target: the root search itself is what is tested here (measured: ~2 N at a mean
+# flexion of ~0.17 rad on this mesh, ~3 min); the paper's 15-50 N levels run in bench/
+TARGET_N = 2.0
+TEST_RANGE_N = (1.0, 60.0)
 
 
 @pytest.fixture(scope="module")
@@ -46,7 +49,7 @@ def setup(mesh, materials):
 
 @pytest.fixture(scope="module")
 def preloaded(setup):
-    return preload_to_grip(setup, TARGET_N)
+    return preload_to_grip(setup, TARGET_N, grip_range=TEST_RANGE_N)
 
 
 # ------------------------------------------------------------------------------ cheap checks
@@ -95,7 +98,7 @@ def test_root_search_hits_target(preloaded):
     st = preloaded
     assert abs(st.grip_force_N / TARGET_N - 1.0) <= 0.005
     assert st.moment_scale_Nm > 0 and st.moments_Nm == pytest.approx(
-        tuple(st.moment_scale_Nm * r for r in (1.0, 2.0, 3.0)))
+        tuple(st.moment_scale_Nm * r for r in st.moment_ratio))
     # definitions: resultant normal ≤ sum of normal magnitudes
     assert st.grip_force_N <= st.normal_force_sum_N + 1e-12
     assert st.newton_iterations > 0 and st.n_steps > 0 and st.wall_time_s > 0
@@ -104,16 +107,18 @@ def test_root_search_hits_target(preloaded):
 
 def test_contact_force_balance(preloaded):
     """Σ contact forces on the finger + palm link forces on M = applied loads (pure couples:
-    zero net force), to 1e-6 of the contact resultant."""
+    zero net force), to Newton's force tolerance (atol 2e-5 N, ``fe_core.preload``) plus 1e-6
+    of the contact resultant."""
     st = preloaded
     fc = st.contact_resultant_N()
     resid = fc + st.palm_link_force_N
-    assert np.linalg.norm(resid) <= 1e-6 * np.linalg.norm(fc)
+    assert np.linalg.norm(resid) <= 2e-5 + 1e-6 * np.linalg.norm(fc)
 
 
 def test_no_penetration_beyond_tolerance_and_valid_contact_state(preloaded):
     st = preloaded
     assert st.max_penetration_m <= st.penetration_tol_m
+    assert st.uncovered_min_gap_m > 0       # no unchecked skin node reached the handle
     act = st.contact_status != OPEN
     assert act.sum() >= 10
     assert np.all(st.contact_normal_force_N[~act] == 0.0)
