@@ -203,35 +203,22 @@ def node_contact(x: np.ndarray, areas: np.ndarray, params: ContactParams,
         kN = epsN
     kN = kN * np.ones_like(epsN)
 
-    I3 = np.eye(3)
     Pp = np.diag([1.0, 1.0, 0.0])
     nn = n[:, :, None] * n[:, None, :]
     dn = (Pp - nn) / r[:, None, None]                 # ∂n/∂x (symmetric)
     Kb = kN[:, None, None] * nn - (tN / r)[:, None, None] * (Pp - nn)
 
     d = x - history.stick_points
-    T = I3 - nn
+    T = np.eye(3) - nn
     gT = np.einsum("aij,aj->ai", T, d)
     G = T - np.einsum("a,aij->aij", np.einsum("ai,ai->a", n, d), dn) \
         - n[:, :, None] * np.einsum("aij,aj->ai", dn, d)[:, None, :]
     if params.slip_regularisation_m > 0:
-        return _regularised_friction(g, n, tN, kN, active, gT, G, Kb, mu_f, areas,
-                                     params.slip_regularisation_m)
-    t_trial = -epsT[:, None] * gT
-    nt = np.linalg.norm(t_trial, axis=1)
-    slip = active & (nt > mu_f * tN)
-    stick = active & ~slip
-    tT = np.zeros((n_nodes, 3))
-    tT[stick] = t_trial[stick]
-    Kb[stick] += epsT[stick, None, None] * G[stick]
-    if np.any(slip):
-        gn = np.linalg.norm(gT[slip], axis=1)
-        gh = gT[slip] / gn[:, None]
-        tT[slip] = -mu_f * tN[slip, None] * gh
-        Kb[slip] += (-mu_f * kN[slip, None, None] * gh[:, :, None] * n[slip, None, :]
-                     + (mu_f * tN[slip] / gn)[:, None, None]
-                     * np.einsum("aij,ajk->aik", I3 - gh[:, :, None] * gh[:, None, :],
-                                 G[slip]))
+        tT, KT, stick, slip = _regularised_friction(n, tN, kN, active, gT, G, mu_f,
+                                                    params.slip_regularisation_m)
+    else:
+        tT, KT, stick, slip = _return_map_friction(n, tN, kN, active, gT, G, epsT, mu_f)
+    Kb = Kb + KT
     Kb[~active] = 0.0
     status = np.full(n_nodes, OPEN, dtype=np.int8)
     status[stick], status[slip] = STICK, SLIP
@@ -243,31 +230,45 @@ def node_contact(x: np.ndarray, areas: np.ndarray, params: ContactParams,
     return state, Kb
 
 
-def _regularised_friction(g, n, tN, kN, active, gT, G, Kb, mu_f, areas, delta):
-    """State and blocks of ``node_contact`` under regularised Coulomb friction (ContactParams).
+def _return_map_friction(n, tN, kN, active, gT, G, epsT, mu_f):
+    """Stick/slip return map (ContactParams without ``slip_regularisation_m``): tangential
+    forces (n, 3), their blocks −∂f_T/∂x (n, 3, 3) and the stick/slip masks."""
+    n_nodes = len(tN)
+    t_trial = -epsT[:, None] * gT
+    nt = np.linalg.norm(t_trial, axis=1)
+    slip = active & (nt > mu_f * tN)
+    stick = active & ~slip
+    tT = np.zeros((n_nodes, 3))
+    KT = np.zeros((n_nodes, 3, 3))
+    tT[stick] = t_trial[stick]
+    KT[stick] = epsT[stick, None, None] * G[stick]
+    if np.any(slip):
+        gn = np.linalg.norm(gT[slip], axis=1)
+        gh = gT[slip] / gn[:, None]
+        tT[slip] = -mu_f * tN[slip, None] * gh
+        KT[slip] = (-mu_f * kN[slip, None, None] * gh[:, :, None] * n[slip, None, :]
+                    + (mu_f * tN[slip] / gn)[:, None, None]
+                    * np.einsum("aij,ajk->aik", np.eye(3) - gh[:, :, None] * gh[:, None, :],
+                                G[slip]))
+    return tT, KT, stick, slip
+
+
+def _regularised_friction(n, tN, kN, active, gT, G, mu_f, delta):
+    """Regularised Coulomb friction (ContactParams ``slip_regularisation_m`` = δ): tangential
+    forces, their blocks and the stick (|g_T| ≤ δ) / slip masks.
 
     f_T = −μ t_N φ, φ = g_T/ρ, ρ = √(|g_T|² + δ²);
     −∂f_T/∂x = −μ k_N φ⊗n + μ t_N (I/ρ − g_T⊗g_T/ρ³) G.
     """
-    n_nodes = len(g)
     rho = np.sqrt(np.einsum("ai,ai->a", gT, gT) + delta * delta)
     phi = gT / rho[:, None]
     tT = np.where(active[:, None], -mu_f * tN[:, None] * phi, 0.0)
     dphi = (np.eye(3)[None] / rho[:, None, None]
             - gT[:, :, None] * gT[:, None, :] / rho[:, None, None] ** 3)
     KT = (-mu_f * kN[:, None, None] * phi[:, :, None] * n[:, None, :]
-          + (mu_f * tN / 1.0)[:, None, None] * np.einsum("aij,ajk->aik", dphi, G))
-    Kb = Kb + np.where(active[:, None, None], KT, 0.0)
-    Kb[~active] = 0.0
-    status = np.full(n_nodes, OPEN, dtype=np.int8)
+          + (mu_f * tN)[:, None, None] * np.einsum("aij,ajk->aik", dphi, G))
     slipping = np.linalg.norm(gT, axis=1) > delta
-    status[active & ~slipping], status[active & slipping] = STICK, SLIP
-    force = tN[:, None] * n + tT
-    with np.errstate(divide="ignore", invalid="ignore"):
-        pressure = np.where(np.asarray(areas) > 0, tN / np.asarray(areas, dtype=float), 0.0)
-    state = ContactState(gap=g, normal=n, normal_force=tN, pressure=pressure,
-                         tangential_force=tT, force=force, status=status)
-    return state, Kb
+    return tT, KT, active & ~slipping, active & slipping
 
 
 def contact_response(u: np.ndarray, X: np.ndarray, node_dofs: np.ndarray, areas: np.ndarray,

@@ -107,9 +107,6 @@ class FaceRotations:
                           np.asarray(c.components, dtype=np.int64), d, A))
         return cls(faces, n_full)
 
-    def thetas(self, q: np.ndarray) -> list[np.ndarray]:
-        return [A @ q for (_, _, _, A) in self.faces]
-
     def correction(self, q: np.ndarray) -> np.ndarray:
         """N(q) (n_full,): ((R − I − [θ]×) d)_c on the face DOFs, zero elsewhere (m)."""
         N = np.zeros(self.n_full)
@@ -125,7 +122,7 @@ class FaceRotations:
         n_q = len(q)
         for (dofs, comp, d, A) in self.faces:
             th = A @ q
-            dR = rotation_derivatives(th)                       # (3k, 3, 3)
+            dR = rotation_derivatives(th)                       # (3, 3, 3) [k, i, j]
             dE = dR - np.stack([_skew(e) for e in np.eye(3)])   # minus ∂[θ]×/∂θ_k
             # G[i, k] = ∂N_i/∂θ_k = (dE_k d_i)_{c_i}
             G = np.einsum("kab,ib->iak", dE, d)[np.arange(len(dofs)), comp]   # (ndof_f, 3)

@@ -158,7 +158,7 @@ def finite_rotation_terms(state: PreloadState, mesh, materials: Mapping,
         return None, None
     prob._forces(q, 0.0, False)
     f = prob.last_full_residual
-    n = setup.n_free + (max(s.stop for s in setup.layout.values()) - setup.n_free)
+    n = max(s.stop for s in setup.layout.values())   # free FE DOFs + joint coordinates
     Tcorr = prob.rotations.jacobian_correction(q)[:setup.n_fe, :n].tocsr()
     Krot = prob.rotations.geometric_stiffness(q, f)[:n, :n].tocsr()
     return Tcorr, Krot

@@ -415,16 +415,11 @@ class FlexionControl:
         m = np.asarray(self.problem.moment_vector, dtype=float)
         self.m = m
         self.r_sum = float(m.sum())
-        self.n_q = m.size
-        mc = sp.csr_matrix(-m[:, None])
-        self._border = mc
+        self._border = sp.csr_matrix(-m[:, None])
 
     def psi(self, lf: float) -> float:
         a, b = self.psi_path
         return a + lf * (b - a)
-
-    def mean_flexion(self, q) -> float:
-        return float(self.m @ q) / self.r_sum
 
     def _f(self, z, lf, need):
         q, s = z[:-1], z[-1]
