@@ -7,6 +7,7 @@ write placeholder results.
 from __future__ import annotations
 
 import argparse
+import logging
 import sys
 import textwrap
 from pathlib import Path
@@ -50,6 +51,8 @@ def _common(p: argparse.ArgumentParser) -> None:
                    help="output directory (default: fingervib-out/)")
     p.add_argument("--cache-dir", type=Path, default=None,
                    help="cache directory (default: $FINGERVIB_CACHE or ~/.cache/fingervib)")
+    p.add_argument("--quiet", action="store_true",
+                   help="no per-step progress lines from fe_core (preload load steps, ROM fits)")
 
 
 def _grip_arg(text: str) -> float:
@@ -84,14 +87,44 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _ProgressFormatter(logging.Formatter):
+    """``[fe_core] <elapsed> <message>``: one line per load step of the preload etc."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        return f"[{record.name.split('.')[0]}] {record.relativeCreated / 1e3:7.0f} s  " \
+               f"{record.getMessage()}"
+
+
+def enable_progress(quiet: bool = False) -> logging.Handler | None:
+    """Show the INFO records of ``fe_core`` (preload load steps, ROM fits) on stderr.
+
+    Only fe_core's logger gets the handler: third-party INFO records (scikit-fem logs every
+    basis it builds) stay hidden. Returns the handler so a caller can remove it again.
+    """
+    if quiet:
+        return None
+    logger = logging.getLogger("fe_core")
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(_ProgressFormatter())
+    logger.addHandler(handler)
+    if logger.level == logging.NOTSET or logger.level > logging.INFO:
+        logger.setLevel(logging.INFO)
+    return handler
+
+
 def _dispatch(args: argparse.Namespace) -> int:
     from fingervib import pipeline  # imported late: --help stays fast and light
 
     config = load_config(args.config)
-    handler = getattr(pipeline, "cli_" + args.verb.replace("-", "_"), None)
-    if handler is None:
+    stage = getattr(pipeline, "cli_" + args.verb.replace("-", "_"), None)
+    if stage is None:
         raise NotImplementedStage(f"'fingervib {args.verb}' is not implemented yet")
-    return int(handler(config, args) or 0)
+    progress = enable_progress(getattr(args, "quiet", False))
+    try:
+        return int(stage(config, args) or 0)
+    finally:  # main() may be called many times in one process (tests): no duplicate lines
+        if progress is not None:
+            logging.getLogger("fe_core").removeHandler(progress)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -54,3 +54,23 @@ def test_console_script_entry_point_runs():
     r = subprocess.run([sys.executable, "-m", "fingervib.cli", "--help"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0 and "fingervib" in r.stdout
+
+
+def test_progress_shows_fe_core_info_once_and_quiet_hides_it(capsys):
+    """The preload's load-step lines (fe_core INFO) reach the CLI user; scikit-fem's do not,
+    and repeated main() calls in one process do not stack handlers."""
+    import logging
+
+    from fingervib.cli import enable_progress
+
+    for _ in range(2):
+        h = enable_progress(quiet=False)
+        logging.getLogger("fe_core.preload").info("ψ %.4f rad", 0.25)
+        logging.getLogger("skfem.assembly").info("Initializing CellBasis")
+        logging.getLogger("fe_core").removeHandler(h)
+    err = capsys.readouterr().err
+    assert err.count("ψ 0.2500 rad") == 2 and err.count("[fe_core]") == 2
+    assert "CellBasis" not in err
+    assert enable_progress(quiet=True) is None
+    logging.getLogger("fe_core.preload").info("hidden")
+    assert "hidden" not in capsys.readouterr().err
