@@ -46,6 +46,8 @@ and never fitted: they check the estimate. The stated error per band is the larg
 """
 from __future__ import annotations
 
+import logging
+
 import ctypes
 import json
 import os
@@ -73,6 +75,8 @@ DEFAULT_BANDS: tuple[tuple[str, float, float, float | None], ...] = (
     ("10_1000Hz", 10.0, 1000.0, 1.0),
     ("1_5kHz", 1000.0, 5000.0, 3.0),
 )
+
+log = logging.getLogger(__name__)
 
 
 class UnstableModelError(RuntimeError):
@@ -778,9 +782,11 @@ class VectorFittingReductor:
             hold = band_errors_pct(np.array(f_hold), fit(f_hold), H_hold, peaks, self.bands)
             est_b, hold_b = _band_max(est), _band_max(hold)
             self.history.append(_Stage(len(f_fit), n, est_b, hold_b))
+            msg = (f"ROM fit: {self.n_solves:3d} solves, {len(f_fit):3d} fitted, order {n:3d}, "
+                   f"error estimate {np.round(est_b, 3)} %, hold-outs {np.round(hold_b, 3)} %")
+            log.info(msg)
             if self.verbose:
-                print(f"[rom] solves {self.n_solves:3d}  fit {len(f_fit):3d}  order {n:3d}  "
-                      f"est {np.round(est_b, 3)}  hold {np.round(hold_b, 3)}")
+                print(f"[rom] {msg}")
             ok_est = np.all(~np.isfinite(targets) | (est_b <= targets))
             ok_hold = np.all(~np.isfinite(targets) | np.isnan(hold_b) | (hold_b <= targets))
             converged = bool(ok_est and ok_hold)

@@ -87,6 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: loggers whose INFO records are the CLI's progress lines (preload steps, ROM fit rounds)
+PROGRESS_LOGGERS = ("fe_core", "fingervib.system_model")
+
+
 class _ProgressFormatter(logging.Formatter):
     """``[fe_core] <elapsed> <message>``: one line per load step of the preload etc."""
 
@@ -96,20 +100,27 @@ class _ProgressFormatter(logging.Formatter):
 
 
 def enable_progress(quiet: bool = False) -> logging.Handler | None:
-    """Show the INFO records of ``fe_core`` (preload load steps, ROM fits) on stderr.
+    """Show the INFO records of ``PROGRESS_LOGGERS`` (preload load steps, ROM fits) on stderr.
 
-    Only fe_core's logger gets the handler: third-party INFO records (scikit-fem logs every
-    basis it builds) stay hidden. Returns the handler so a caller can remove it again.
+    Only those loggers get the handler: third-party INFO records (scikit-fem logs every basis
+    it builds) stay hidden. Returns the handler for ``disable_progress``.
     """
     if quiet:
         return None
-    logger = logging.getLogger("fe_core")
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(_ProgressFormatter())
-    logger.addHandler(handler)
-    if logger.level == logging.NOTSET or logger.level > logging.INFO:
-        logger.setLevel(logging.INFO)
+    for name in PROGRESS_LOGGERS:
+        logger = logging.getLogger(name)
+        logger.addHandler(handler)
+        if logger.level == logging.NOTSET or logger.level > logging.INFO:
+            logger.setLevel(logging.INFO)
     return handler
+
+
+def disable_progress(handler: logging.Handler | None) -> None:
+    if handler is not None:
+        for name in PROGRESS_LOGGERS:
+            logging.getLogger(name).removeHandler(handler)
 
 
 def _dispatch(args: argparse.Namespace) -> int:
@@ -123,8 +134,7 @@ def _dispatch(args: argparse.Namespace) -> int:
     try:
         return int(stage(config, args) or 0)
     finally:  # main() may be called many times in one process (tests): no duplicate lines
-        if progress is not None:
-            logging.getLogger("fe_core").removeHandler(progress)
+        disable_progress(progress)
 
 
 def main(argv: list[str] | None = None) -> int:

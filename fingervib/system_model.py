@@ -52,6 +52,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 import math
 import time
 from pathlib import Path
@@ -61,6 +62,8 @@ import numpy as np
 
 from fingervib.cache import StageCache, stage_key
 from fmu_src import romdata
+
+log = logging.getLogger(__name__)
 
 AXES = ("x", "y", "z")
 SEGMENTS = ("distal", "middle", "proximal")
@@ -237,9 +240,11 @@ def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", 
         peaks = np.maximum(curve_peaks(G_all), curve_peaks(fmu_transfer(stored, np.geomspace(10.0, 5000.0, 600))))
         G_rom = fmu_transfer(stored, f_val)
         err_val = fmu_errors_pct(G_rom, G_ref, f_val, peaks)
+        msg = (f"ROM validation round {rnd}: {len(f_val)} fresh solves, order {order}, "
+               f"errors {np.round(err_val, 3)} % of peak")
+        log.info(msg)
         if verbose:
-            print(f"[rom] validation round {rnd}: {len(f_val)} fresh solves, order {order}, "
-                  f"errors {np.round(err_val, 3)} %")
+            print(f"[rom] {msg}")
         if np.all(np.isnan(err_val) | (err_val <= targets)) or rnd == max_rounds - 1:
             break
         f_fit = np.array(sorted(sampler.samples))
@@ -432,7 +437,7 @@ def finger_statespace(rom, name: str = "finger"):
                  outputs=list(rom.output_names), name=name)
 
 
-def assembled_statespace(rom, config, shaker: bool = False, link_direction=(0.0, 1.0, 0.0)):
+def assembled_statespace(rom, config, shaker: bool = False, link_direction=None):
     """Finger ROM + palm/arm (``lumped.palm_arm_block``) (+ shaker) as one ``control.StateSpace``
     (``control.interconnect``, signals connected by name):
 
@@ -445,11 +450,18 @@ def assembled_statespace(rom, config, shaker: bool = False, link_direction=(0.0,
     ``lumped.triaxial_shaker_block`` loaded by the palm's force on the handle (the finger's own
     reaction on the handle is not fed back: the ROM does not output it): inputs
     ``shaker_voltage_*``, extra outputs ``handle_acc_*``.
+
+    ``link_direction`` of the palm's handle links: by default that of the FE model the ROM
+    came from (handle axis → MCP, ``rom.meta['palm_point_m']``), else +y.
     """
     import control as ct
     from lumped.interconnect import handle_kinematics_block
     from lumped.palm_arm import names
     finger = finger_statespace(rom, "finger")
+    if link_direction is None:
+        from lumped.palm_arm import link_direction_from_point
+        point = (rom.meta or {}).get("palm_point_m")
+        link_direction = (0.0, 1.0, 0.0) if point is None else link_direction_from_point(point)
     palm = palm_block(config, link_direction)
     conns = ([[f"finger.mcp_disp_{a}", f"palm_arm.palm_disp_{a}"] for a in AXES]
              + [[f"finger.mcp_vel_{a}", f"palm_arm.palm_vel_{a}"] for a in AXES]

@@ -61,15 +61,17 @@ def test_progress_shows_fe_core_info_once_and_quiet_hides_it(capsys):
     and repeated main() calls in one process do not stack handlers."""
     import logging
 
-    from fingervib.cli import enable_progress
+    from fingervib.cli import disable_progress, enable_progress
 
     for _ in range(2):
         h = enable_progress(quiet=False)
         logging.getLogger("fe_core.preload").info("ψ %.4f rad", 0.25)
+        logging.getLogger("fingervib.system_model").info("ROM validation round 0")
         logging.getLogger("skfem.assembly").info("Initializing CellBasis")
-        logging.getLogger("fe_core").removeHandler(h)
+        disable_progress(h)
     err = capsys.readouterr().err
     assert err.count("ψ 0.2500 rad") == 2 and err.count("[fe_core]") == 2
+    assert err.count("[fingervib] ") == 2
     assert "CellBasis" not in err
     assert enable_progress(quiet=True) is None
     logging.getLogger("fe_core.preload").info("hidden")
