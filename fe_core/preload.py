@@ -109,7 +109,8 @@ from .solvers import factorize, is_symmetric, resolve_backend
 
 __all__ = ["PreloadParams", "PreloadSetup", "PreloadState", "GripPreloadError",
            "GripNotReachedError", "build_preload", "solve_flexion", "preload_to_grip",
-           "preload_to_grips", "FlexionControl",
+           "preload_to_grips", "FlexionControl", "equilibrium_check",
+           "element_min_principal_log_strain",
            "zero_state", "long_term_material", "static_law", "covering_stiffness_ratio",
            "GRIP_RANGE_N", "SOFT_GROUPS", "check_grip_target", "make_linear_solver"]
 
@@ -719,6 +720,25 @@ def min_principal_log_strain(group: ElementGroup, u: np.ndarray) -> np.ndarray:
     return 0.5 * np.log(ev.min(axis=1))
 
 
+def element_min_principal_log_strain(mesh, displacement_m: np.ndarray) -> np.ndarray:
+    """Per tetrahedron of ``mesh`` (all groups) the smallest principal logarithmic strain of
+    the P2 displacement field (DOF 3·node + component on scikit-fem's P2 numbering, as
+    ``PreloadState.displacement_m``), min over the degree-2 quadrature points. Negative in
+    compression: the paper's Fig. 5 maps −LE_min ("maximal compressive LE")."""
+    from skfem import Basis, ElementTetP2, ElementVector
+
+    from .mesh import to_skfem
+    basis = Basis(to_skfem(mesh), ElementVector(ElementTetP2()), intorder=2)
+    u = np.asarray(displacement_m, dtype=float)
+    if u.shape != (basis.N,):
+        raise ValueError(f"displacement has {u.size} DOFs, the P2 mesh {basis.N}")
+    G = basis.interpolate(u).grad                  # (3, 3, E, Q): ∂u_i/∂X_J
+    F = np.eye(3)[:, :, None, None] + G
+    F = np.moveaxis(F, (0, 1), (-2, -1))           # (E, Q, 3, 3)
+    ev = np.linalg.eigvalsh(np.swapaxes(F, -1, -2) @ F)[..., 0]
+    return 0.5 * np.log(ev.min(axis=1))
+
+
 def joint_rotations(q: np.ndarray, layout) -> dict[str, float]:
     """|θ| (rad) of the five end-face reference points from the joint coordinates of q.
 
@@ -976,6 +996,39 @@ def preload_to_grips(setup: PreloadSetup, grips_N: Sequence[float],
         if on_level is not None:
             on_level(target, out[target])
     return [out[t] for t in targets]
+
+
+def equilibrium_check(setup: PreloadSetup, state: PreloadState) -> dict:
+    """Re-evaluate the equilibrium of a stored state (a cache entry, or a reference state
+    shipped with the tests) with the *current* code, mesh and parameters.
+
+    Returns ``residual_N`` (|R_q(q) − s m|, the out-of-balance generalised force with the
+    state's own friction history), ``force_scale_N`` (what the Newton tolerance is relative
+    to) and the recomputed ``grip_force_N``. A state from another mesh raises ValueError.
+    Does not change the setup's contact history.
+    """
+    mesh_hash = setup.mesh.content_hash() if hasattr(setup.mesh, "content_hash") else ""
+    if state.mesh_hash and mesh_hash and state.mesh_hash != mesh_hash:
+        raise ValueError(f"preload state is for mesh {state.mesh_hash}, not {mesh_hash}")
+    n_q = setup.T.shape[1]
+    if np.shape(state.q) != (n_q,):
+        raise ValueError(f"preload state has {np.size(state.q)} unknowns, the setup {n_q}")
+    prob = setup.problem
+    saved = prob.get_history()
+    try:
+        prob.set_history(ContactHistory(np.array(state.contact_multipliers_N, dtype=float),
+                                        np.array(state.contact_stick_points_m, dtype=float)))
+        ctl = FlexionControl(prob)
+        ctl.psi_path = (state.mean_flexion_rad, state.mean_flexion_rad)
+        z = np.concatenate([np.asarray(state.q, float), [state.moment_scale_Nm]])
+        R = ctl.residual(z, 1.0)
+        scale = ctl.force_scale(z, 1.0)
+        st = prob.contact_state(z[:-1], 1.0)
+    finally:
+        prob.set_history(saved)
+    fN = (st.normal_force[:, None] * st.normal).sum(axis=0)
+    return {"residual_N": float(np.linalg.norm(R[:-1])), "force_scale_N": float(scale),
+            "grip_force_N": float(np.linalg.norm(fN))}
 
 
 def _refine(run: _Runner, ramp: list, target: float, tol: float, fail) -> _Record:

@@ -160,6 +160,7 @@ def summary_entry(sweep: SweepResult) -> dict:
                          "peak_T": round(float(sweep.peak_T[s]), 6),
                          "T_at_f_min": round(float(sweep.T[s][0]), 6)} for s in SEGMENTS},
         **{k: sweep.meta[k] for k in ("max_contact_pressure_Pa", "max_compressive_log_strain",
+                                      "max_compressive_log_strain_per_segment",
                                       "newton_iterations", "load_steps", "cutbacks",
                                       "preload_s", "moments_Nm", "n_contact_nodes")
            if k in sweep.meta},
@@ -253,6 +254,17 @@ def _load_preload(path):
                                 f"recompute this grip level — other levels are untouched") from None
 
 
+def preload_setup(config: Config, mesh):
+    """``fe_core.preload.PreloadSetup`` of the config's materials, joints, palm/arm, contact
+    and grip parameters on ``mesh`` (what every preload of this config solves)."""
+    from fe_core.preload import PreloadParams, build_preload
+    materials, palm, joints, contact = _fe_params(config)
+    params = PreloadParams(moment_ratio=tuple(config.grip.moment_ratio_dip_pip_mcp),
+                           friction_coefficient=config.contact.friction_coefficient,
+                           backend=config.solver.backend)
+    return build_preload(mesh, materials, palm, joints, contact, params)
+
+
 def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: StageCache,
                   also: tuple = ()):
     """The moment-driven static grip at ``grip_N`` (stage 1 of the paper), cached per grip level
@@ -263,7 +275,7 @@ def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: Stage
     does not depend on which others were asked for). Each level is saved as soon as the ramp
     has it; a failure leaves other levels' entries alone.
     """
-    from fe_core.preload import PreloadParams, build_preload, preload_to_grips
+    from fe_core.preload import preload_to_grips
 
     path = _preload_path(config, mesh, preset, grip_N, cache)
     if path.exists():
@@ -271,12 +283,8 @@ def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: Stage
     levels = sorted({float(grip_N)} | {float(g) for g in also
                                        if not _preload_path(config, mesh, preset, g,
                                                             cache).exists()})
-    materials, palm, joints, contact = _fe_params(config)
-    params = PreloadParams(moment_ratio=tuple(config.grip.moment_ratio_dip_pip_mcp),
-                           friction_coefficient=config.contact.friction_coefficient,
-                           backend=config.solver.backend)
     log(f"preload {', '.join(grip_label(g) for g in levels)} N ({preset}, one flexion ramp) ...")
-    setup = build_preload(mesh, materials, palm, joints, contact, params)
+    setup = preload_setup(config, mesh)
 
     def store(g, state):
         p = _preload_path(config, mesh, preset, g, cache)
@@ -296,6 +304,8 @@ def preload_summary(state) -> dict:
             "max_contact_pressure_Pa": dict(zip(SEGMENTS, (round(float(p), 1) for p in
                                                            state.max_contact_pressure_Pa))),
             "max_compressive_log_strain": round(float(state.max_compressive_log_strain), 4),
+            "max_compressive_log_strain_per_segment": dict(zip(SEGMENTS, (
+                round(float(x), 4) for x in state.max_compressive_log_strain_per_segment))),
             "newton_iterations": int(state.newton_iterations), "load_steps": int(state.n_steps),
             "cutbacks": int(state.n_cutbacks), "preload_s": round(float(state.wall_time_s), 1),
             "moments_Nm": [float(m) for m in state.moments_Nm],
@@ -341,6 +351,10 @@ def cli_sweep(config: Config, args) -> int:
             + f"  [{time.perf_counter() - t0:.1f} s]")
     write_sweep_outputs(args.out, mesh, sweeps, config, args.preset,
                         vtu=not getattr(args, "no_vtu", False))
+    if config.grip.preload and not getattr(args, "no_vtu", False):
+        for g in sweeps:  # the deformed states (cached by the sweep's preload stage)
+            write_preload_outputs(args.out, mesh, preload_stage(config, mesh, args.preset, g,
+                                                                cache), g, config)
     log(f"wrote {args.out}/summary.json, transmissibility_*N.csv, transmissibility.png")
     return 0
 
@@ -434,12 +448,21 @@ def cli_build_fmu(config: Config, args) -> int:
 COSIM_CHECK_FREQS_HZ = (25.0, 60.0, 150.0, 400.0, 900.0)
 
 
-def _cosim_entries(config, fmu, sweeps, freqs_check, cache: StageCache | None = None,
+def palm_link_direction(rom) -> np.ndarray:
+    """The palm/arm's handle-link direction of the FE model the ROM came from (axis → MCP;
+    ``fe_core.joints``): the lumped palm block must use the same one, or co-simulation and
+    Bode compare a different palm with the monolithic solve."""
+    from lumped.palm_arm import link_direction_from_point
+    return link_direction_from_point(rom.meta["palm_point_m"])
+
+
+def _cosim_entries(config, fmu, sweeps, freqs_check, roms: dict, cache: StageCache | None = None,
                    stack_key: str = "") -> dict:
     from fingervib import system_model as sm
     out = {}
     for g, sw in sweeps.items():
         key = stage_key("cosim_check", dataclasses.asdict(config), stack_key, float(g),
+                        [float(x) for x in palm_link_direction(roms[g])],
                         sw.freqs_Hz, list(freqs_check))
         hit = cache.load("cosim_check", key) if cache is not None and stack_key else None
         if hit is not None:
@@ -451,7 +474,8 @@ def _cosim_entries(config, fmu, sweeps, freqs_check, cache: StageCache | None = 
         idx = np.unique([int(np.argmin(np.abs(np.log(sw.freqs_Hz / f)))) for f in freqs_check])
         f_chk = sw.freqs_Hz[idx]
         direct_T = {s: sw.T[s][idx] for s in SEGMENTS}
-        res = sm.cosim_check(fmu, config, g, direct_T, f_chk)
+        res = sm.cosim_check(fmu, config, g, direct_T, f_chk,
+                             link_direction=palm_link_direction(roms[g]))
         out[g] = {"max_rel_error": {s: round(res[s], 5) for s in SEGMENTS},
                   "freqs_Hz": [float(f) for f in res["freqs_hz"]],
                   "converged": bool(np.all(res["converged"])),
@@ -486,9 +510,9 @@ def cli_cosim(config: Config, args) -> int:
     mesh = mesh_stage(config, args.preset, _cache_dir(args))
     grips = list(config.grip.levels_N)
     sweeps = _sweeps(config, args.preset, grips, cache, mesh)
-    _, stack = rom_stack_stage(config, args.preset, grips, cache, mesh)
+    roms, stack = rom_stack_stage(config, args.preset, grips, cache, mesh)
     fmu = fmu_in_out(stack, Path(args.out))
-    entries = _cosim_entries(config, fmu, sweeps, np.asarray(COSIM_CHECK_FREQS_HZ), cache,
+    entries = _cosim_entries(config, fmu, sweeps, np.asarray(COSIM_CHECK_FREQS_HZ), roms, cache,
                              stack.stem)
     merge_summary(Path(args.out) / "summary.json",
                   {"cosim": {grip_label(g): e for g, e in entries.items()}})
@@ -535,13 +559,13 @@ def cli_run(config: Config, args) -> int:
     fmu = fmu_in_out(stack, out)
     log(f"FMU: {fmu}")
     entries = _cosim_entries(config, fmu, {g: sweeps[g] for g in grips[:1]},
-                             np.asarray(COSIM_CHECK_FREQS_HZ), cache, stack.stem)
+                             np.asarray(COSIM_CHECK_FREQS_HZ), roms, cache, stack.stem)
     _plot_cosim(out / "cosim_vs_direct.png", {g: sweeps[g] for g in entries}, entries)
     bode, stamp = out / "bode_assembled.png", out / "bode_assembled.png.stack"
     if not (bode.exists() and stamp.exists() and stamp.read_text() == stack.name):
         # control.bode_plot of the ~450-state interconnection takes ~12 s: redraw only when
         # the ROM stack changed
-        sys_ = sm.assembled_statespace(roms[grips[0]], config)
+        sys_ = sm.assembled_statespace(roms[grips[0]], config)  # the FE model's palm links
         sm.bode_png(sys_, bode,
                     title=f"ROM {grip_label(grips[0])} N + palm/arm (python-control interconnect)")
         stamp.write_text(stack.name)
@@ -558,9 +582,10 @@ def cli_run(config: Config, args) -> int:
     return 0
 
 
-def write_preload_outputs(out: Path, mesh, state, grip_N: float) -> None:
-    """Deformed finger (VTU: displacement, contact pressure per node) and the contact-pressure
-    map per segment (PNG, the paper's Fig. 4) of one preloaded grip level."""
+def write_preload_outputs(out: Path, mesh, state, grip_N: float, config: Config | None = None) -> None:
+    """Deformed finger (VTU: displacement and contact pressure per node, minimum principal log
+    strain per element), the contact-pressure map per segment (PNG, the paper's Fig. 4) and
+    the compressive log strain on the central cross-section (PNG, Fig. 5) of one grip level."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -578,7 +603,16 @@ def write_preload_outputs(out: Path, mesh, state, grip_N: float) -> None:
     m = to_meshio(mesh)
     m.point_data["displacement_m"] = u
     m.point_data["contact_pressure_Pa"] = p
+    from fe_core.preload import element_min_principal_log_strain
+    le_min = element_min_principal_log_strain(mesh, state.displacement_m)
+    m.cell_data["log_strain_min"] = [le_min]
     meshio.write(out / f"preload_{grip_label(grip_N)}N.vtu", m)
+    from fingervib.report import plot_strain_cross_section
+    radius = None if config is None else config.geometry.covering_radius_m
+    plot_strain_cross_section(
+        out / f"log_strain_{grip_label(grip_N)}N.png", mesh, state.displacement_m, -le_min,
+        f"max compressive log strain, central cross-section, {grip_label(grip_N)} N grip "
+        f"(soft-tissue max {state.max_compressive_log_strain:.2f})", handle_radius_m=radius)
 
     seg_of_node = np.zeros(n, int)
     seg_of_node[mesh.tets.ravel()] = np.repeat(mesh.element_segment, 4)
@@ -607,8 +641,9 @@ def cli_preload(config: Config, args) -> int:
     grips = _grips(config, args)
     for g in grips:
         state = preload_stage(config, mesh, args.preset, g, cache, also=tuple(grips))
-        write_preload_outputs(args.out, mesh, state, g)
+        write_preload_outputs(args.out, mesh, state, g, config)
         entries[grip_label(g)] = preload_summary(state)
     merge_summary(Path(args.out) / "summary.json", {"preset": args.preset, "preload": entries})
-    log(f"wrote {args.out}/summary.json, preload_<G>N.vtu, contact_pressure_<G>N.png")
+    log(f"wrote {args.out}/summary.json, preload_<G>N.vtu, contact_pressure_<G>N.png, "
+        "log_strain_<G>N.png")
     return 0

@@ -15,8 +15,9 @@ from fe_core.mesh import MeshSpec, cached_mesh
 from fe_core.nonlinear import NewtonOptions, PreloadDivergedError
 from fe_core.preload import (GRIP_RANGE_N, GripNotReachedError, GripPreloadError,
                              PreloadParams, PreloadState, build_preload, check_grip_target,
-                             covering_penalty, covering_stiffness_ratio, preload_to_grip,
-                             zero_state)
+                             covering_penalty, covering_stiffness_ratio,
+                             element_min_principal_log_strain, equilibrium_check,
+                             preload_to_grip, zero_state)
 from fingervib.config import load_config
 
 # h 6 mm, nail 4 mm, 4 divisions round the thinnest bone: 1085 nodes, 4384 tets (P2 ~21k DOF)
@@ -84,6 +85,31 @@ def test_covering_penalty_is_table1_winkler_and_effectively_rigid(mesh, material
     assert p.normal_penalty_Pa_per_m == pytest.approx(setup.params.penalty_factor * eps_p)
     assert p.penetration_tol_m == pytest.approx(setup.params.penetration_tol * 0.0015)
     assert p.friction_coefficient == 0.3
+
+
+def test_element_log_strain_of_a_homogeneous_deformation(mesh):
+    """F = diag(1.05, 0.8, 1) everywhere: LE_min = ln 0.8 in every element (to round-off),
+    and the Fig. 5 cross-section of the finger mid-plane cuts a few hundred elements."""
+    from skfem import Basis, ElementTetP2, ElementVector
+
+    from fe_core.mesh import to_skfem
+    from fingervib.report import tet_plane_section
+    X = Basis(to_skfem(mesh), ElementVector(ElementTetP2())).doflocs   # (3, N) per DOF
+    stretch = np.array([1.05, 0.8, 1.0])
+    comp = np.arange(X.shape[1]) % 3                                    # DOF 3·node + i
+    u = (stretch[comp] - 1.0) * X[comp, np.arange(X.shape[1])]
+    le = element_min_principal_log_strain(mesh, u)
+    assert le.shape == (mesh.n_tets,)
+    np.testing.assert_allclose(le, np.log(0.8), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="DOFs"):
+        element_min_principal_log_strain(mesh, u[:-3])
+    z0 = 0.5 * (mesh.points[:, 2].min() + mesh.points[:, 2].max())
+    cut, polys = tet_plane_section(mesh.points, mesh.tets, z0)
+    assert len(cut) > 100 and all(len(p) in (3, 4) for p in polys)
+    for pl in polys:   # section vertices lie on the plane
+        for a, b, t in pl:
+            z = mesh.points[a, 2] + t * (mesh.points[b, 2] - mesh.points[a, 2])
+            assert abs(z - z0) < 1e-12
 
 
 def test_zero_state_is_unloaded(setup):
@@ -165,6 +191,23 @@ def test_state_save_load_roundtrip(preloaded, tmp_path):
     p.write_bytes(b"garbage")
     with pytest.raises(ValueError, match="corrupt"):
         PreloadState.load(p)
+
+
+def test_equilibrium_check_of_a_stored_state(preloaded, setup, tmp_path):
+    """A saved state re-evaluated with the current code is in balance to Newton's tolerance
+    (rtol 1e-6 of the force scale, atol 2e-5 N: fe_core.preload's NewtonOptions) and gives the
+    same grip; a perturbed one is not; another mesh's state is refused."""
+    p = tmp_path / "pre.npz"
+    preloaded.save(p)
+    st = PreloadState.load(p)
+    chk = equilibrium_check(setup, st)
+    assert chk["residual_N"] <= 2e-5 + 1e-6 * chk["force_scale_N"], chk
+    assert chk["grip_force_N"] == pytest.approx(st.grip_force_N, rel=1e-9)
+    import dataclasses
+    bumped = dataclasses.replace(st, moment_scale_Nm=st.moment_scale_Nm * 1.01)
+    assert equilibrium_check(setup, bumped)["residual_N"] > 100 * chk["residual_N"]
+    with pytest.raises(ValueError, match="mesh"):
+        equilibrium_check(setup, dataclasses.replace(st, mesh_hash="0" * 16))
 
 
 # ------------------------------------------------------------------------------ failures
