@@ -169,6 +169,14 @@ class PreloadParams:
     flexion_step_rad     first increment of the controlled mean flexion ψ (rad)
     max_flexion_step_rad largest increment of ψ (rad)
     max_flexion_rad      ψ above which a grip target counts as unreachable (rad)
+    grip_peak_drop       the ramp ends as past its grip maximum when the grip falls this
+                         fraction below the largest grip seen (the finger slides/curls round
+                         the handle: G(ψ) has a maximum, higher targets are unreachable)
+    stall_steps, stall_flexion_rad, stall_grip_rtol
+                         ... or when the last ``stall_steps`` accepted steps together advance
+                         ψ by less than ``stall_flexion_rad`` and the grip by less than
+                         ``stall_grip_rtol`` (Newton creeping along a limit point: measured on
+                         the coarse finger at 16 N, 0.0003 rad per 60 s step)
     grip_rtol            root-search tolerance on the grip force (0.5 %)
     backend              linear solver for Newton (``fe_core.solvers.factorize``)
     """
@@ -184,6 +192,10 @@ class PreloadParams:
     flexion_step_rad: float = 0.004
     max_flexion_step_rad: float = 0.02
     max_flexion_rad: float = 1.2
+    grip_peak_drop: float = 0.01
+    stall_steps: int = 6
+    stall_flexion_rad: float = 0.004
+    stall_grip_rtol: float = 0.002
     grip_rtol: float = 0.005
     max_root_iterations: int = 15
     newton: NewtonOptions = field(default_factory=_default_newton)
@@ -198,6 +210,10 @@ class PreloadParams:
             raise ValueError("need 0 < flexion_step_rad ≤ max_flexion_step_rad < "
                              f"max_flexion_rad, got {self.flexion_step_rad}, "
                              f"{self.max_flexion_step_rad}, {self.max_flexion_rad}")
+        if not (0 < self.grip_peak_drop < 0.5 and self.stall_steps >= 2
+                and self.stall_flexion_rad > 0 and self.stall_grip_rtol > 0):
+            raise ValueError("need 0 < grip_peak_drop < 0.5, stall_steps ≥ 2, "
+                             "stall_flexion_rad > 0 and stall_grip_rtol > 0")
         if not 0 < self.grip_rtol < 0.1:
             raise ValueError(f"grip_rtol {self.grip_rtol} must be in (0, 0.1)")
         if not (self.penalty_factor > 0 and self.contact_onset_m >= 0
@@ -864,6 +880,9 @@ class _Runner:
         self.history: list = []
         self.stats = {"iterations": 0, "steps": 0, "cutbacks": 0}
         self.t0 = time.perf_counter()
+        self.peak: _Record | None = None     # largest grip of the ramp so far
+        self.recent: list[_Record] = []      # the last accepted steps (stall test)
+        self.limit: str | None = None        # why the ramp ended below its target
         prob = setup.problem
         prob.contact.history = _initial_history(prob.contact)
         n_q = setup.T.shape[1]
@@ -900,7 +919,9 @@ class _Runner:
             log.info("ψ %.4f rad: s %.4g N·m, grip %.3f N, %d nodes in contact, %.0f s",
                      rec.psi, rec.s, rec.grip, int(np.sum(st.status != OPEN)),
                      time.perf_counter() - self.t0)
-            return stop_above is not None and rec.grip > stop_above
+            if stop_above is None:
+                return False
+            return rec.grip > stop_above or self._limit_point(rec)
 
         try:
             res = solve_load_path(ctl, start.z, 0.0, 1.0, opts, linear_solver=self.solver,
@@ -917,6 +938,28 @@ class _Runner:
                 f"{exc.message}", list(self.history),
                 ConvergedState(rec.z, rec.psi, rec.history), self._state(rec)) from exc
         return last[0]
+
+    def _limit_point(self, rec: _Record) -> bool:
+        """True when the ramp has passed its grip maximum or stalls at a limit point
+        (``PreloadParams.grip_peak_drop`` / ``stall_*``); sets ``self.limit``."""
+        p = self.setup.params
+        if self.peak is None or rec.grip > self.peak.grip:
+            self.peak = rec
+        self.recent.append(rec)
+        del self.recent[:-p.stall_steps - 1]
+        if rec.grip < (1.0 - p.grip_peak_drop) * self.peak.grip:
+            self.limit = (f"the grip peaks at {self.peak.grip:.4g} N (mean flexion "
+                          f"{self.peak.psi:.4g} rad) and falls to {rec.grip:.4g} N beyond it")
+            return True
+        if len(self.recent) > p.stall_steps:
+            first = self.recent[0]
+            if (rec.psi - first.psi < p.stall_flexion_rad
+                    and abs(rec.grip - first.grip) < p.stall_grip_rtol * max(first.grip, 1e-9)):
+                self.limit = (f"the ramp stalls at a limit point: {p.stall_steps} steps advanced "
+                              f"the mean flexion by {rec.psi - first.psi:.2g} rad and the grip "
+                              f"by {rec.grip - first.grip:.2g} N (at {rec.grip:.4g} N)")
+                return True
+        return False
 
     def _absorb(self, hist, psi_from, psi_to):
         for h in hist:
@@ -983,6 +1026,10 @@ def preload_to_grips(setup: PreloadSetup, grips_N: Sequence[float],
         if rec.grip <= target * (1 + tol):
             rec = run.advance(rec, p.max_flexion_rad, stop_above=target * (1 + tol))
             if rec.grip < target * (1 - tol):
+                if run.limit is not None:
+                    fail(f"grip target {target:g} N not reached: {run.limit}; with the moment "
+                         f"ratio {tuple(p.moment_ratio)} (DIP:PIP:MCP) the finger slides round "
+                         f"the handle instead of pressing harder", run.peak)
                 fail(f"grip target {target:g} N not reached: {rec.grip:.4g} N at the "
                      f"mean-flexion cap {p.max_flexion_rad:g} rad (max_flexion_rad)", rec)
         out[target] = run._state(_refine(run, list(run.records), target, tol, fail))

@@ -9,6 +9,7 @@ functions are what ``fingervib.cli`` dispatches to; stages not built yet raise
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import sys
 import time
@@ -273,30 +274,72 @@ def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: Stage
     ``also``: other grip levels to compute in the same flexion ramp if they are not cached yet
     (``fe_core.preload.preload_to_grips``: one ramp serves every level, and each level's state
     does not depend on which others were asked for). Each level is saved as soon as the ramp
-    has it; a failure leaves other levels' entries alone.
+    has it; a failure leaves other levels' entries alone, and the requested level is returned
+    if the ramp found it before another level failed.
+
+    A level the ramp cannot reach (``GripNotReachedError``: the grip peaks below it, or the
+    flexion cap) is recorded beside the cache entry (``.unreachable.json``) with the reason, so
+    the next request fails at once instead of repeating a long ramp; delete it to retry.
     """
-    from fe_core.preload import preload_to_grips
+    from fe_core.preload import GripNotReachedError, preload_to_grips
 
     path = _preload_path(config, mesh, preset, grip_N, cache)
     if path.exists():
         return _load_preload(path)
+    _raise_if_unreachable(path, grip_N)
     levels = sorted({float(grip_N)} | {float(g) for g in also
                                        if not _preload_path(config, mesh, preset, g,
-                                                            cache).exists()})
+                                                            cache).exists()
+                                       and not _unreachable_path(_preload_path(
+                                           config, mesh, preset, g, cache)).exists()})
     log(f"preload {', '.join(grip_label(g) for g in levels)} N ({preset}, one flexion ramp) ...")
     setup = preload_setup(config, mesh)
+    stored = {}
 
     def store(g, state):
         p = _preload_path(config, mesh, preset, g, cache)
         p.parent.mkdir(parents=True, exist_ok=True)
         state.save(p)
+        stored[float(g)] = state
         log(f"preload {grip_label(g)} N: grip {state.grip_force_N:.3f} N, max pressure "
             + "/".join(f"{x / 1e3:.1f}" for x in state.max_contact_pressure_Pa)
             + f" kPa, max compressive log strain {state.max_compressive_log_strain:.3f}, "
             f"{state.newton_iterations} Newton iterations, {state.wall_time_s:.0f} s")
 
-    states = preload_to_grips(setup, levels, on_level=store)
+    try:
+        states = preload_to_grips(setup, levels, on_level=store)
+    except GripNotReachedError as exc:
+        for g in levels:
+            if g not in stored:
+                from fingervib.cache import atomic_write_text
+                atomic_write_text(_unreachable_path(_preload_path(config, mesh, preset, g, cache)),
+                                  json.dumps({"grip_N": g, "reason": str(exc)}, indent=1))
+        if float(grip_N) in stored:
+            log(f"preload: {exc}")
+            return stored[float(grip_N)]
+        raise
+    except Exception as exc:
+        if float(grip_N) in stored:  # another level failed after this one was found
+            log(f"preload: {type(exc).__name__}: {exc}")
+            return stored[float(grip_N)]
+        raise
     return states[levels.index(float(grip_N))]
+
+
+def _unreachable_path(preload_path: Path) -> Path:
+    return preload_path.with_suffix(".unreachable.json")
+
+
+def _raise_if_unreachable(path: Path, grip_N: float) -> None:
+    from fe_core.preload import GripNotReachedError
+    marker = _unreachable_path(path)
+    if marker.exists():
+        try:
+            reason = json.loads(marker.read_text())["reason"]
+        except Exception:
+            reason = "(unreadable record)"
+        raise GripNotReachedError(f"{reason} [recorded in {marker}; delete it to retry]",
+                                  [], None, None)
 
 
 def preload_summary(state) -> dict:

@@ -112,6 +112,34 @@ def test_element_log_strain_of_a_homogeneous_deformation(mesh):
             assert abs(z - z0) < 1e-12
 
 
+def _ramp_monitor(**kw):
+    from types import SimpleNamespace
+    return SimpleNamespace(setup=SimpleNamespace(params=PreloadParams(**kw)), peak=None,
+                           recent=[], limit=None)
+
+
+def _rec(psi, grip):
+    from fe_core.preload import _Record
+    return _Record(psi, 0.0, grip, None, None, None)
+
+
+def test_limit_point_detector_sees_a_grip_maximum_and_a_stall():
+    """The measured coarse-finger failure mode (grip 15.9 N, then ψ creeping 3e-4 rad per
+    step, then falling): the ramp must end with a reason instead of creeping for an hour."""
+    from fe_core.preload import _Runner
+    run = _ramp_monitor()
+    rising = [_rec(0.01 * k, 1.0 * k) for k in range(1, 12)]
+    assert not any(_Runner._limit_point(run, r) for r in rising)
+    assert _Runner._limit_point(run, _rec(0.125, 11.0 * 0.985))        # 1.5 % below the peak
+    assert "peaks at 11 N" in run.limit
+    run = _ramp_monitor()
+    creep = [_rec(0.5 + 3e-4 * k, 15.9 + 1e-3 * k) for k in range(7)]
+    hits = [_Runner._limit_point(run, r) for r in creep]
+    assert hits[:-1] == [False] * 6 and hits[-1] and "stalls" in run.limit
+    with pytest.raises(ValueError, match="grip_peak_drop"):
+        PreloadParams(grip_peak_drop=0.0)
+
+
 def test_zero_state_is_unloaded(setup):
     z = zero_state(setup)
     assert z.grip_force_N == 0.0 and z.n_in_contact == 0

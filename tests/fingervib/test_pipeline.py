@@ -73,3 +73,34 @@ def test_report_redraws_from_the_csvs(sweep_out, tmp_path):
     assert main(["report", "--out", str(out)]) == 0
     assert png.stat().st_size > 10_000
     assert main(["report", "--out", str(tmp_path / "empty")]) == 1  # nothing to redraw: an error
+
+
+def test_unreachable_grip_is_remembered_and_fails_at_once(sweep_out, tmp_path, capsys,
+                                                         monkeypatch):
+    """A level the flexion ramp could not reach (its grip peaked below) is recorded beside the
+    cache entry: the next sweep at that level fails in seconds with the recorded reason (one
+    clear line, exit 1) instead of repeating a long ramp; other levels' entries stay."""
+    from fingervib import pipeline
+    from fingervib.cache import StageCache
+    from fingervib.config import config_from_dict
+    _, _, cache_dir, _ = sweep_out
+    cfg = config_from_dict({"grip": {"preload": True}})
+    mesh = pipeline.mesh_stage(cfg, "coarse", cache_dir)          # cached by sweep_out
+    path = pipeline._preload_path(cfg, mesh, "coarse", 30.0, StageCache(cache_dir))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    marker = pipeline._unreachable_path(path)
+    marker.write_text(json.dumps({"grip_N": 30.0, "reason": "the grip peaks at 15.9 N"}))
+    conf = tmp_path / "preload.toml"
+    conf.write_text("[grip]\npreload = true\n")
+    before = sorted(p.name for p in cache_dir.rglob("*") if p.is_file())
+
+    def no_ramp(*a, **k):
+        raise AssertionError("the flexion ramp was started again")
+    import fe_core.preload
+    monkeypatch.setattr(fe_core.preload, "preload_to_grips", no_ramp)
+    code = main(["sweep", "--preset", "coarse", "--grip", "30", "--quiet", "--config", str(conf),
+                 "--out", str(tmp_path / "out"), "--cache-dir", str(cache_dir)])
+    assert code == 1
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "GripNotReachedError" in err and "peaks at 15.9 N" in err and "delete it" in err
+    assert sorted(p.name for p in cache_dir.rglob("*") if p.is_file()) == before
