@@ -81,7 +81,7 @@ FORCE_WEIGHT_HZ = (2.0, 5.0, 20000.0)
 FEEDTHROUGH_LAG_HZ = 1.0e6
 BANDS = (("below_10Hz", 0.0, 10.0, None), ("10_1000Hz", 10.0, 1000.0, 1.0),
          ("1_5kHz", 1000.0, 5000.0, 3.0))
-ROM_CODE_VERSION = "system-rom-1"
+ROM_CODE_VERSION = "system-rom-2"  # 2: 24 validation solves
 
 
 # ----------------------------------------------------------------------------------------------
@@ -198,7 +198,7 @@ def _fresh_frequencies(taken: np.ndarray, n: int, shift: int = 0) -> np.ndarray:
 # ----------------------------------------------------------------------------------------------
 
 def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", *,
-                     n_validation: int = 8, max_rounds: int = 3, verbose: bool = False,
+                     n_validation: int = 24, max_rounds: int = 3, verbose: bool = False,
                      **reductor_kw):
     """Fit the finger FMU's ROM of a split model (module docstring) and state its errors.
 
@@ -208,6 +208,10 @@ def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", 
     to (log-midpoints between solves in 10–5000 Hz). If a target is missed, those solves join
     a refit (from the current poles) and a new fresh set checks it, up to ``max_rounds``.
     The reductor's own n vs n − 6 estimate and hold-out figures are in ``meta``.
+
+    Why 24 validation solves (~16 in 10–1000 Hz, 0.12 decade apart): with 8 the stated error
+    of the preloaded 10 N coarse finger was 0.49 % of peak while a direct solve at 180 Hz,
+    between two validation points, showed 1.05 %.
     """
     from fe_core.rom import ReducedModel, VectorFittingReductor, curve_peaks
     t0 = time.perf_counter()

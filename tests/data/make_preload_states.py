@@ -1,0 +1,55 @@
+"""Regenerate the preload states shipped for the tests (``tests/data/preload_coarse``).
+
+    OPENBLAS_NUM_THREADS=1 python tests/data/make_preload_states.py [--cache-dir DIR]
+
+Runs the pipeline's preload stage (``fingervib.pipeline.preload_stage``: one flexion ramp to
+15 N on the coarse preset, the embedded default configuration with the preload on),
+re-checks each state's equilibrium with ``fe_core.preload.equilibrium_check`` and copies it
+here as ``preload_<G>N.npz``. Needed when the coarse mesh (gmsh, ``fe_core.mesh``) or the
+preload's physics change; tests/fingervib/test_system_preloaded.py says so when it is.
+Measured here (2 cores, one other job): 788 s. The paper's 30 and 50 N are not shipped: on the
+coarse preset the ramp's grip saturates near 16 N (issue 4's note; ``PreloadParams``' limit-point
+detector ends such a ramp with GripNotReachedError).
+"""
+from __future__ import annotations
+
+import argparse
+import logging
+import shutil
+import sys
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE.parents[1]))
+
+from fe_core.preload import equilibrium_check  # noqa: E402
+from fingervib import pipeline  # noqa: E402
+from fingervib.cache import StageCache  # noqa: E402
+from fingervib.config import config_from_dict  # noqa: E402
+
+GRIPS = (15.0,)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cache-dir", type=Path, default=HERE.parents[1] / ".cache" / "states")
+    args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
+    cfg = config_from_dict({"grip": {"preload": True}})
+    cache = StageCache(args.cache_dir)
+    mesh = pipeline.mesh_stage(cfg, "coarse", args.cache_dir)
+    setup = pipeline.preload_setup(cfg, mesh)
+    out = HERE / "preload_coarse"
+    out.mkdir(exist_ok=True)
+    for g in GRIPS:
+        state = pipeline.preload_stage(cfg, mesh, "coarse", g, cache, also=GRIPS)
+        chk = equilibrium_check(setup, state)
+        print(f"{g:g} N: grip {state.grip_force_N:.4f} N, residual {chk['residual_N']:.2e} N "
+              f"(scale {chk['force_scale_N']:.3g} N), {state.newton_iterations} Newton iterations")
+        shutil.copyfile(pipeline._preload_path(cfg, mesh, "coarse", g, cache),
+                        out / f"preload_{g:g}N.npz")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,175 @@
+"""The FMU chain on the *preloaded* coarse finger at 15 N (issue 5's must-show asks for 15, 30
+and 50 N; on the coarse preset the preload's grip saturates near 16 N, issue 4's note; one
+level keeps the suite in budget: a preloaded ROM costs ~3-4 min here):
+preload state → linearisation → ROM → FingerFE.fmu (one stack, the grip parameter selects the
+level) → fmpy co-simulation with the lumped palm/arm, against the monolithic direct solve
+(finger + palm/arm in one FE system) and the python-control interconnection.
+
+The preload states are shipped in ``tests/data/preload_coarse`` (the flexion ramp to 15 N costs
+~13 min here, beyond the test budget; regenerate them with
+``python tests/data/make_preload_states.py``). They are not trusted blindly: each is first
+re-evaluated with the current code (``fe_core.preload.equilibrium_check``): out-of-balance
+force within Newton's tolerance and grip within 0.5 % of its target, or the test fails.
+"""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fe_core.harmonic import solve_harmonic, transmissibility
+from fe_core.preload import PreloadState, equilibrium_check
+from fe_core.rom import curve_peaks
+from fingervib import pipeline, system_model as sm
+from fingervib.cache import StageCache
+from fingervib.config import config_from_dict
+
+DATA = Path(__file__).resolve().parents[1] / "data" / "preload_coarse"
+GRIPS = (15.0,)
+# 20-1000 Hz, the band of the must-show; the coarse preloaded finger resonates at 70-110 Hz
+COSIM_FREQS = np.array([20.0, 45.0, 85.0, 130.0, 220.0, 450.0, 1000.0])
+ROM_CHECK_FREQS = np.array([33.3, 271.0, 3333.0])   # never ROM samples (fresh values)
+
+
+def shipped_state_path(grip_N: float) -> Path:
+    return DATA / f"preload_{grip_N:g}N.npz"
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """Config with the preload on, the coarse mesh, a cache holding the verified states."""
+    cfg = config_from_dict({"grip": {"preload": True}})
+    root = tmp_path_factory.mktemp("preloaded-system")
+    cache = StageCache(root)
+    mesh = pipeline.mesh_stage(cfg, "coarse", root)
+    setup = pipeline.preload_setup(cfg, mesh)
+    checks = {}
+    for g in GRIPS:
+        src = shipped_state_path(g)
+        state = PreloadState.load(src)
+        if state.mesh_hash != mesh.content_hash():
+            pytest.fail(f"{src} was computed on another coarse mesh ({state.mesh_hash}, now "
+                        f"{mesh.content_hash()}: gmsh or the mesh code changed); regenerate "
+                        "with python tests/data/make_preload_states.py")
+        checks[g] = (state, equilibrium_check(setup, state))
+        dst = pipeline._preload_path(cfg, mesh, "coarse", g, cache)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(src, dst)
+    return cfg, mesh, cache, checks
+
+
+@pytest.mark.parametrize("grip", GRIPS)
+def test_shipped_state_is_an_equilibrium_of_the_current_code(world, grip):
+    _, _, _, checks = world
+    state, chk = checks[grip]
+    # Newton's test (fe_core.preload): atol 2e-5 N + rtol 1e-6 of the force scale
+    assert chk["residual_N"] <= 2e-5 + 1e-6 * chk["force_scale_N"], chk
+    assert abs(chk["grip_force_N"] / grip - 1.0) <= 0.005, chk
+    assert state.uncovered_min_gap_m > 0 and state.max_penetration_m <= state.penetration_tol_m
+
+
+@pytest.fixture(scope="module")
+def levels(world):
+    """Per grip: the linearised monolithic model's direct solves and the finger ROM."""
+    cfg, mesh, cache, _ = world
+    out = {}
+    for g in GRIPS:
+        recipe = pipeline.model_factory_for(cfg, mesh, "coarse", g, cache)
+        mono = recipe()
+        rom = sm.rom_stage(cfg, "coarse", g, cache, recipe, recipe=(recipe.key, mesh.content_hash()))
+        direct = solve_harmonic(mono, np.concatenate([COSIM_FREQS, ROM_CHECK_FREQS]),
+                                progress=False)
+        out[g] = (mono, rom, direct)
+    return out
+
+
+@pytest.fixture(scope="module")
+def fmu_path(levels, tmp_path_factory):
+    d = tmp_path_factory.mktemp("preloaded_fmu")
+    stack = sm.rom_stack_file({g: levels[g][1] for g in GRIPS}, d / "stack.npz")
+    return sm.fmu_stage(stack, d)
+
+
+@pytest.mark.parametrize("grip", GRIPS)
+def test_preloaded_rom_meets_issue_targets(levels, grip):
+    _, rom, _ = levels[grip]
+    err = rom.error_pct
+    assert rom.converged and err["10_1000Hz"] <= 1.0 and err["1_5kHz"] <= 3.0, err
+    assert np.max(np.linalg.eigvals(rom.A).real) < 0
+    assert rom.grip_force_N == grip
+
+
+@pytest.mark.parametrize("grip", GRIPS)
+def test_preloaded_bode_matches_monolithic_direct_solve(world, levels, grip):
+    """python-control interconnection (ROM + lumped palm/arm) against the monolithic FE at
+    frequencies the ROM never sampled: within its stated error (% of peak), +25 % for the
+    palm loop's reshaping (as in test_system_model)."""
+    cfg = world[0]
+    _, rom, direct = levels[grip]
+    from lumped.palm_arm import link_direction_from_point
+    link = link_direction_from_point(rom.meta["palm_point_m"])
+    sys = sm.assembled_statespace(rom, cfg, link_direction=link)
+    G = sm.transmissibility_channels(sys, direct.freqs_Hz)
+    Y = direct.Y[:, :9, :]
+    dense = sm.transmissibility_channels(sys, np.geomspace(10, 5000, 300))
+    pk = np.maximum(curve_peaks(dense), curve_peaks(Y))
+    err = np.abs(G - Y) / pk * 100
+    lo = direct.freqs_Hz <= 1000
+    assert err[lo].max() <= rom.error_pct["10_1000Hz"] * 1.25, err[lo].max()
+    assert err[~lo].max() <= rom.error_pct["1_5kHz"] * 1.25, err[~lo].max()
+
+
+@pytest.mark.parametrize("grip", GRIPS)
+def test_preloaded_cosim_matches_monolithic_direct_within_2_percent(world, levels, fmu_path,
+                                                                     grip):
+    """fmpy stepped sine (50 µs step, FMU + palm/arm exchanging MCP acceleration and force)
+    against the monolithic direct solve: eq. 7 transmissibility of each segment within 2 %
+    (relative) over 20-1000 Hz."""
+    cfg = world[0]
+    _, rom, direct = levels[grip]
+    e = np.asarray(cfg.excitation.direction, complex)
+    k = np.arange(COSIM_FREQS.size)
+    T = {s: transmissibility(direct.point(s)[k], e) for s in sm.SEGMENTS}
+    from lumped.palm_arm import link_direction_from_point
+    link = link_direction_from_point(rom.meta["palm_point_m"])
+    res = sm.cosim_check(fmu_path, cfg, grip, T, COSIM_FREQS, link_direction=link)
+    assert res["converged"].all()
+    for s in sm.SEGMENTS:
+        rel = np.abs(res["T_cosim"][s] - T[s]) / T[s]
+        assert rel.max() <= 0.02, (s, rel)
+
+
+def test_cli_sweep_with_preload_writes_issue4_outputs(world, tmp_path):
+    """``fingervib sweep --grip 15`` with the preload on, served from the verified state:
+    summary.json carries the preload figures beside the transmissibility fields; the deformed
+    VTU (pressure, log strain) and the Fig. 4 / Fig. 5 pictures are written."""
+    import json
+
+    import meshio
+
+    from fingervib.cli import main
+    cfg, mesh, cache, checks = world
+    conf = tmp_path / "preload.toml"
+    conf.write_text("[grip]\npreload = true\n")
+    out = tmp_path / "out"
+    assert main(["sweep", "--preset", "coarse", "--grip", "15", "--n-freq", "24", "--quiet",
+                 "--config", str(conf), "--cache-dir", str(cache.root), "--out", str(out)]) == 0
+    entry = json.loads((out / "summary.json").read_text())["grip_levels"]["15"]
+    state = checks[15.0][0]
+    assert entry["grip_force_N"] == pytest.approx(state.grip_force_N, rel=1e-6)
+    assert abs(entry["grip_force_N"] / 15.0 - 1) <= 0.005
+    assert set(entry["max_contact_pressure_Pa"]) == set(sm.SEGMENTS)
+    assert entry["max_compressive_log_strain"] == pytest.approx(
+        state.max_compressive_log_strain, rel=1e-3)
+    assert entry["newton_iterations"] > 0 and entry["load_steps"] > 0 and entry["preload_s"] > 0
+    for s in sm.SEGMENTS:   # T → 1 at low frequency is reported, and the curve is finite
+        assert np.isfinite(entry["segments"][s]["peak_T"]) and entry["segments"][s]["T_at_f_min"] > 0
+    vtu = meshio.read(out / "preload_15N.vtu")
+    assert "contact_pressure_Pa" in vtu.point_data and "log_strain_min" in vtu.cell_data
+    le = vtu.cell_data["log_strain_min"][0]
+    # the element field's soft-tissue minimum is the state's reported maximum compression
+    assert -le.min() == pytest.approx(state.max_compressive_log_strain, rel=1e-6)
+    for png in ("contact_pressure_15N.png", "log_strain_15N.png", "transmissibility.png"):
+        assert (out / png).stat().st_size > 10_000, png
