@@ -239,8 +239,19 @@ def _fe_params(config: Config):
             ContactParams.from_covering(config.materials.covering))
 
 
+def preload_inputs(config: Config) -> dict:
+    """What a preload state depends on besides the mesh and the grip target: materials,
+    joints, palm/arm, contact and the moment ratio — not the grip levels asked for, the
+    frequency grid, the excitation or the solver (so changing those reuses the states)."""
+    return {"materials": dataclasses.asdict(config.materials),
+            "joints": dataclasses.asdict(config.joints),
+            "palm_arm": dataclasses.asdict(config.palm_arm),
+            "contact": dataclasses.asdict(config.contact),
+            "moment_ratio": [float(x) for x in config.grip.moment_ratio_dip_pip_mcp]}
+
+
 def _preload_path(config: Config, mesh, preset: str, grip_N: float, cache: StageCache):
-    key = stage_key("preload", dataclasses.asdict(config), preset, float(grip_N),
+    key = stage_key("preload", preload_inputs(config), preset, float(grip_N),
                     mesh.content_hash())
     return cache.root / "preload" / f"preload_{grip_label(grip_N)}N_{key}.npz"
 
