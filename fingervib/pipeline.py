@@ -389,20 +389,31 @@ def model_factory_for(config: Config, mesh, preset: str, grip_N: float,
     return ModelRecipe(("preload", float(grip_N)), build)
 
 
+class SomeLevelsFailed(RuntimeError):
+    """Some grip levels of a CLI verb failed; the others' results are written."""
+
+
 def cli_sweep(config: Config, args) -> int:
     cache = StageCache(_cache_dir(args))
     mesh = mesh_stage(config, args.preset, _cache_dir(args))
-    sweeps = {}
+    sweeps, failed = {}, {}
     for g in _grips(config, args):
         t0 = time.perf_counter()
-        sweeps[g] = sweep_stage(config, args.preset, g, cache, mesh,
-                                model_factory_for(config, mesh, args.preset, g, cache),
-                                n_points=getattr(args, "n_freq", None))
+        try:
+            sweeps[g] = sweep_stage(config, args.preset, g, cache, mesh,
+                                    model_factory_for(config, mesh, args.preset, g, cache),
+                                    n_points=getattr(args, "n_freq", None))
+        except Exception as exc:  # e.g. an unreachable grip: the other levels still count
+            failed[g] = exc
+            log(f"sweep {grip_label(g)} N failed: {type(exc).__name__}: {exc}")
+            continue
         sw = sweeps[g]
         log(f"sweep {grip_label(g)} N ({args.preset}, {sw.meta['n_dof']} DOF, "
             f"{sw.meta['backend']}): " + ", ".join(
                 f"{s} {sw.resonance_Hz[s]:.0f} Hz / {sw.peak_T[s]:.2f}" for s in SEGMENTS)
             + f"  [{time.perf_counter() - t0:.1f} s]")
+    if not sweeps:
+        raise next(iter(failed.values()))
     write_sweep_outputs(args.out, mesh, sweeps, config, args.preset,
                         vtu=not getattr(args, "no_vtu", False))
     if config.grip.preload and not getattr(args, "no_vtu", False):
@@ -410,6 +421,11 @@ def cli_sweep(config: Config, args) -> int:
             write_preload_outputs(args.out, mesh, preload_stage(config, mesh, args.preset, g,
                                                                 cache), g, config)
     log(f"wrote {args.out}/summary.json, transmissibility_*N.csv, transmissibility.png")
+    if failed:
+        first = next(iter(failed.values()))
+        raise SomeLevelsFailed(f"{len(failed)} grip level(s) failed "
+                          f"({', '.join(grip_label(g) for g in failed)} N; the others are "
+                          f"written): {first}") from first
     return 0
 
 

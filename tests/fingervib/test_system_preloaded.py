@@ -215,3 +215,29 @@ def test_cosim_coupling_error_falls_with_the_step(world, levels, fmu_path, grip)
         res = sm.cosim_transmissibility(fmu_path, cfg, grip, f, link_direction=link, dt=dt)
         errs.append(float(np.abs(res["T"]["proximal"] - Tb)[0]))
     assert errs[1] <= 0.6 * errs[0], errs
+
+
+def test_cli_sweep_writes_reachable_levels_when_another_fails(world, tmp_path, capsys):
+    """``sweep --grip 15 --grip 30`` with 30 N recorded unreachable: the 15 N results are
+    written, the verb exits 1 with one line naming the failed level and the reason."""
+    import json
+
+    from fingervib.cli import main
+    cfg, mesh, cache, _ = world
+    marker = pipeline._unreachable_path(pipeline._preload_path(cfg, mesh, "coarse", 30.0, cache))
+    marker.write_text(json.dumps({"grip_N": 30.0, "reason": "the grip peaks at 15.9 N"}))
+    conf = tmp_path / "preload.toml"
+    conf.write_text("[grip]\npreload = true\n")
+    out = tmp_path / "out"
+    try:
+        code = main(["sweep", "--preset", "coarse", "--grip", "15", "--grip", "30", "--n-freq",
+                     "24", "--no-vtu", "--quiet", "--config", str(conf),
+                     "--cache-dir", str(cache.root), "--out", str(out)])
+    finally:
+        marker.unlink()
+    assert code == 1
+    last = capsys.readouterr().err.strip().splitlines()[-1]
+    assert "1 grip level(s) failed (30 N" in last and "peaks at 15.9 N" in last
+    summary = json.loads((out / "summary.json").read_text())
+    assert list(summary["grip_levels"]) == ["15"]
+    assert (out / "transmissibility_15N.csv").exists()
