@@ -64,17 +64,90 @@ def _model_pattern(model: SecondOrderModel):
     return P, data
 
 
+class _SweepSolver:
+    """Factorises Z(ω) on the model's fixed pattern, keeping the PARDISO analysis from one
+    frequency to the next (the per-process state of a sweep)."""
+
+    def __init__(self, model: SecondOrderModel, name: str):
+        self.model, self.name = model, name
+        self.P, data = _model_pattern(model)
+        self.dM, self.dC, self.dK0, self.dKv = data[0], data[1], data[2], data[3:]
+        self.weights = [w for _, w in model.K_visco]
+        self.symmetric = all(is_symmetric(A) for A in [model.M, model.C, model.K0]
+                             + [Kj for Kj, _ in model.K_visco])
+        self.Cp = sp.csr_matrix(model.Cp)
+        self.fact = None
+
+    def solve(self, f_Hz: float, keep_field: bool):
+        """(Y (p, m), U (n, m) or None, factor s, solve s) at one frequency."""
+        n, m = self.model.n_dof, self.model.n_inputs
+        w = 2 * np.pi * f_Hz
+        z = self.dK0 + 1j * w * self.dC - w**2 * self.dM
+        for dj, wj in zip(self.dKv, self.weights):
+            z = z + complex(np.asarray(wj(np.asarray(w)))) * dj
+        Z = sp.csr_matrix((z, self.P.indices, self.P.indptr), shape=(n, n))
+        t0 = time.perf_counter()
+        self.fact = factorize(Z, self.name,
+                              symmetric=self.symmetric if self.name == "pardiso" else None,
+                              previous=self.fact)
+        t1 = time.perf_counter()
+        U = self.fact.solve(self.model.rhs(w)).reshape(n, m)
+        t2 = time.perf_counter()
+        return self.Cp @ U, (U if keep_field else None), t1 - t0, t2 - t1
+
+    def free(self):
+        if self.fact is not None and hasattr(self.fact, "free"):
+            self.fact.free()
+        self.fact = None
+
+
+_WORKER: dict = {}
+
+
+def _worker_init(model, name):
+    # one MKL/BLAS thread per worker process: the workers are the parallelism (set before
+    # MKL is first loaded in this freshly spawned interpreter)
+    import os
+    os.environ["MKL_NUM_THREADS"] = "1"
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    _WORKER["solver"] = _SweepSolver(model, name)
+
+
+def _worker_solve(tasks):
+    sol = _WORKER["solver"]
+    return [(k, *sol.solve(f, keep)) for k, f, keep in tasks]
+
+
+def default_workers() -> int:
+    """Worker processes for a sweep: one per core, at most 4 (``os.sched_getaffinity``)."""
+    import os
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
 def solve_harmonic(model: SecondOrderModel, freqs_Hz, backend: str = "auto",
-                   progress: bool = True, field_freqs_Hz=None) -> FrequencyResponse:
+                   progress: bool = True, field_freqs_Hz=None,
+                   workers: int = 1) -> FrequencyResponse:
     """Direct frequency sweep of ``model`` (see module docstring).
 
     ``freqs_Hz`` may include 0 (static response). ``field_freqs_Hz``: frequencies (each must be
     one of ``freqs_Hz``) at which to keep the full fields U. The backend actually used is
     recorded in the result.
+
+    ``workers`` > 1 splits the frequencies over that many spawned processes, each with one
+    MKL thread and its own PARDISO analysis (reused over its share). Why: one coarse-preset
+    refactorisation is 0.37 s on one thread and barely faster on two, so two processes
+    halve a sweep on two cores. Each frequency's solve is the same computation either way:
+    the results equal the sequential ones (tested).
     """
     freqs = np.atleast_1d(np.asarray(freqs_Hz, dtype=float))
     if np.any(freqs < 0):
         raise ValueError("frequencies must be ≥ 0")
+    if int(workers) < 1:
+        raise ValueError(f"workers = {workers} must be ≥ 1")
     want = np.atleast_1d(np.asarray([] if field_freqs_Hz is None else field_freqs_Hz, float))
     keep = {}
     for l, ff in enumerate(want):
@@ -83,38 +156,47 @@ def solve_harmonic(model: SecondOrderModel, freqs_Hz, backend: str = "auto",
             raise ValueError(f"field frequency {ff} Hz is not in freqs_Hz")
         keep[int(hit[0])] = l
     name = resolve_backend(backend)
-    P, data = _model_pattern(model)
-    dM, dC, dK0, dKv = data[0], data[1], data[2], data[3:]
-    weights = [w for _, w in model.K_visco]
-    symmetric = all(is_symmetric(A) for A in [model.M, model.C, model.K0]
-                    + [Kj for Kj, _ in model.K_visco])
     n, m, p = model.n_dof, model.n_inputs, model.n_outputs
-    Cp = sp.csr_matrix(model.Cp)
     Y = np.zeros((freqs.size, p, m), dtype=complex)
     fields = np.zeros((want.size, n, m), dtype=complex) if want.size else None
     t_fac = np.zeros(freqs.size)
     t_sol = np.zeros(freqs.size)
-    fact = None
-    for k in tqdm(range(freqs.size), disable=not progress, desc=f"harmonic ({name}, {n} DOF)",
-                  unit="freq"):
-        w = 2 * np.pi * freqs[k]
-        z = dK0 + 1j * w * dC - w**2 * dM
-        for dj, wj in zip(dKv, weights):
-            z = z + complex(np.asarray(wj(np.asarray(w)))) * dj
-        Z = sp.csr_matrix((z, P.indices, P.indptr), shape=(n, n))
-        t0 = time.perf_counter()
-        fact = factorize(Z, name, symmetric=symmetric if name == "pardiso" else None,
-                         previous=fact)
-        t1 = time.perf_counter()
-        U = fact.solve(model.rhs(w))
-        t_sol[k] = time.perf_counter() - t1
-        t_fac[k] = t1 - t0
-        U = U.reshape(n, m)
-        Y[k] = Cp @ U
+
+    def store(k, y, U, tf, ts):
+        Y[k], t_fac[k], t_sol[k] = y, tf, ts
         if k in keep:
             fields[keep[k]] = U
-    if fact is not None and hasattr(fact, "free"):
-        fact.free()
+
+    bar = tqdm(total=freqs.size, disable=not progress, unit="freq",
+               desc=f"harmonic ({name}, {n} DOF{f', {workers} workers' if workers > 1 else ''})")
+    workers = int(min(workers, max(1, freqs.size // 2)))
+    if workers == 1:
+        sol = _SweepSolver(model, name)
+        try:
+            for k in range(freqs.size):
+                store(k, *sol.solve(freqs[k], k in keep))
+                bar.update(1)
+        finally:
+            sol.free()
+            bar.close()
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor, as_completed
+        # contiguous blocks, several per worker: neighbouring frequencies per process, and a
+        # progress bar that moves
+        n_blocks = min(freqs.size, 4 * workers)
+        blocks = [b for b in np.array_split(np.arange(freqs.size), n_blocks) if b.size]
+        try:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                     initializer=_worker_init, initargs=(model, name)) as ex:
+                futs = [ex.submit(_worker_solve, [(int(k), float(freqs[k]), int(k) in keep)
+                                                  for k in b]) for b in blocks]
+                for fu in as_completed(futs):
+                    for k, y, U, tf, ts in fu.result():
+                        store(k, y, U, tf, ts)
+                    bar.update(len(fu.result()))
+        finally:
+            bar.close()
     return FrequencyResponse(freqs_Hz=freqs, Y=Y, input_names=tuple(model.input_names),
                              output_names=tuple(model.output_names), backend=name, n_dof=n,
                              field_freqs_Hz=want, fields=fields, factor_time_s=t_fac,

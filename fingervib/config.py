@@ -54,6 +54,7 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "f_min_Hz": (0.01, 1e5),
     "f_max_Hz": (0.01, 1e5),
     "n_points": (2, 100000),
+    "workers": (0, 64),
     "length_m": (1e-3, 0.2),
     "h_m": (1e-4, 0.05),
     "core_circle_divisions": (3, 64),
@@ -102,6 +103,7 @@ class FrequencyConfig:
 @dataclass(frozen=True)
 class SolverConfig:
     backend: Literal["auto", "superlu", "pardiso"] = "auto"
+    workers: int = 0   # sweep processes; 0: one per core (at most 4)
 
 
 @dataclass(frozen=True)

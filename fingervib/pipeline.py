@@ -94,7 +94,10 @@ def sweep_stage(config: Config, preset: str, grip_N: float, cache: StageCache, m
     t0 = time.perf_counter()
     model = model_factory()
     t_model = time.perf_counter() - t0
-    fr = solve_harmonic(model, freqs, backend=config.solver.backend, progress=progress)
+    from fe_core.harmonic import default_workers
+    workers = config.solver.workers or default_workers()
+    fr = solve_harmonic(model, freqs, backend=config.solver.backend, progress=progress,
+                        workers=workers)
     e = np.asarray(config.excitation.direction, complex)
     peaks = {s: resonance_and_peak(freqs, transmissibility(fr.point(s), e)) for s in SEGMENTS}
     # Fields at the resonances: one extra solve each, on the exact resonant frequency.
@@ -108,7 +111,8 @@ def sweep_stage(config: Config, preset: str, grip_N: float, cache: StageCache, m
             "output_names": list(fr.output_names),
             "contact_model": model.meta.get("contact_model", "linear tied springs (no preload)"),
             "model_build_s": t_model, "sweep_s": float(fr.factor_time_s.sum() + fr.solve_time_s.sum()),
-            "factor_s_mean": float(fr.factor_time_s.mean()), "n_freq": int(freqs.size)}
+            "factor_s_mean": float(fr.factor_time_s.mean()), "n_freq": int(freqs.size),
+            "workers": int(workers)}
     meta.update(model.meta.get("summary", {}))
     arrays = {"freqs_Hz": freqs, "Y": fr.Y, "nodal_fields": nodal}
     cache.store("sweep", key, arrays, meta)

@@ -121,3 +121,24 @@ def test_resonance_and_peak_parabolic_on_log_grid():
     i = np.argmax(T_grid)
     assert abs(f_res - f_true) < abs(grid[i] - f_true) and abs(T_pk - T_true) < abs(T_grid[i] - T_true)
     assert resonance_and_peak([1.0, 2.0, 3.0], [3.0, 2.0, 1.0]) == (1.0, 3.0)  # edge: sample
+
+
+@pytest.mark.parametrize("backend", ["superlu"] + (["pardiso"] if S.pardiso_available() else []))
+def test_parallel_sweep_equals_sequential(backend):
+    """workers=2 (spawned processes, one MKL thread each) gives the sequential sweep's
+    responses and fields. SuperLU: the same computation, to round-off. PARDISO: its
+    scaling/matching analysis depends on the values of the first matrix each process
+    factorises, so pivots may differ (measured 1e-9 relative): rtol 1e-7."""
+    model, _, _ = sprung_block(k_total=50.0, c_total=0.05, where="bottom", order=2)
+    f = np.geomspace(10.0, 3000.0, 11)
+    one = solve_harmonic(model, f, backend=backend, progress=False, field_freqs_Hz=[f[7]])
+    two = solve_harmonic(model, f, backend=backend, progress=False, field_freqs_Hz=[f[7]],
+                         workers=2)
+    assert two.backend == one.backend
+    rtol = 1e-12 if backend == "superlu" else 1e-7
+    np.testing.assert_allclose(two.Y, one.Y, rtol=rtol, atol=rtol * 1e-2 * np.abs(one.Y).max())
+    np.testing.assert_allclose(two.fields, one.fields, rtol=rtol,
+                               atol=rtol * 1e-2 * np.abs(one.fields).max())
+    assert np.all(two.factor_time_s > 0)
+    with pytest.raises(ValueError, match="workers"):
+        solve_harmonic(model, f, workers=0)
