@@ -119,13 +119,17 @@ def _worker_solve(tasks):
 
 
 def default_workers() -> int:
-    """Worker processes for a sweep: one per core, at most 4 (``os.sched_getaffinity``)."""
+    """Worker processes for a sweep: one per core, at most 2 (``os.sched_getaffinity``).
+
+    At most 2: each process holds its own copy of the model and its factors (~0.5 GB on the
+    coarse preset, several GB on fine), and two processes on this 2-core machine gave only
+    1.27× (200 coarse frequencies: 79.8 s → 62.9 s; memory bandwidth, not cores, limits)."""
     import os
     try:
         n = len(os.sched_getaffinity(0))
     except AttributeError:  # pragma: no cover - not Linux
         n = os.cpu_count() or 1
-    return max(1, min(4, n))
+    return max(1, min(2, n))
 
 
 def solve_harmonic(model: SecondOrderModel, freqs_Hz, backend: str = "auto",
@@ -139,8 +143,8 @@ def solve_harmonic(model: SecondOrderModel, freqs_Hz, backend: str = "auto",
 
     ``workers`` > 1 splits the frequencies over that many spawned processes, each with one
     MKL thread and its own PARDISO analysis (reused over its share). Why: one coarse-preset
-    refactorisation is 0.37 s on one thread and barely faster on two, so two processes
-    halve a sweep on two cores. Each frequency's solve is the same computation either way:
+    refactorisation is 0.37 s on one thread and barely faster on two; two processes on two
+    cores measured 1.27× (``bench/bench_sweep_workers.py``). Each frequency's solve is the same computation either way:
     the results equal the sequential ones (tested).
     """
     freqs = np.atleast_1d(np.asarray(freqs_Hz, dtype=float))

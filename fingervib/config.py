@@ -103,7 +103,7 @@ class FrequencyConfig:
 @dataclass(frozen=True)
 class SolverConfig:
     backend: Literal["auto", "superlu", "pardiso"] = "auto"
-    workers: int = 0   # sweep processes; 0: one per core (at most 4)
+    workers: int = 0   # sweep processes; 0: one per core (at most 2)
 
 
 @dataclass(frozen=True)
