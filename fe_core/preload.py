@@ -110,7 +110,7 @@ from .solvers import factorize, is_symmetric, resolve_backend
 __all__ = ["PreloadParams", "PreloadSetup", "PreloadState", "GripPreloadError",
            "GripNotReachedError", "build_preload", "solve_flexion", "preload_to_grip",
            "preload_to_grips", "FlexionControl", "equilibrium_check",
-           "element_min_principal_log_strain",
+           "element_min_principal_log_strain", "element_jacobian_range",
            "zero_state", "long_term_material", "static_law", "covering_stiffness_ratio",
            "GRIP_RANGE_N", "SOFT_GROUPS", "check_grip_target", "make_linear_solver"]
 
@@ -736,23 +736,39 @@ def min_principal_log_strain(group: ElementGroup, u: np.ndarray) -> np.ndarray:
     return 0.5 * np.log(ev.min(axis=1))
 
 
-def element_min_principal_log_strain(mesh, displacement_m: np.ndarray) -> np.ndarray:
-    """Per tetrahedron of ``mesh`` (all groups) the smallest principal logarithmic strain of
-    the P2 displacement field (DOF 3·node + component on scikit-fem's P2 numbering, as
-    ``PreloadState.displacement_m``), min over the degree-2 quadrature points. Negative in
-    compression: the paper's Fig. 5 maps −LE_min ("maximal compressive LE")."""
+def _deformation_gradient_on_mesh(mesh, displacement_m: np.ndarray, intorder: int) -> np.ndarray:
+    """F (E, Q, 3, 3) of the P2 displacement field (DOF 3·node + component on scikit-fem's P2
+    numbering, as ``PreloadState.displacement_m``) at degree-``intorder`` quadrature points."""
     from skfem import Basis, ElementTetP2, ElementVector
 
     from .mesh import to_skfem
-    basis = Basis(to_skfem(mesh), ElementVector(ElementTetP2()), intorder=2)
+    basis = Basis(to_skfem(mesh), ElementVector(ElementTetP2()), intorder=intorder)
     u = np.asarray(displacement_m, dtype=float)
     if u.shape != (basis.N,):
         raise ValueError(f"displacement has {u.size} DOFs, the P2 mesh {basis.N}")
     G = basis.interpolate(u).grad                  # (3, 3, E, Q): ∂u_i/∂X_J
     F = np.eye(3)[:, :, None, None] + G
-    F = np.moveaxis(F, (0, 1), (-2, -1))           # (E, Q, 3, 3)
+    return np.moveaxis(F, (0, 1), (-2, -1))
+
+
+def element_min_principal_log_strain(mesh, displacement_m: np.ndarray) -> np.ndarray:
+    """Per tetrahedron of ``mesh`` (all groups) the smallest principal logarithmic strain of
+    the P2 displacement field, min over the degree-2 quadrature points (those of the static
+    solve). Negative in compression: the paper's Fig. 5 maps −LE_min ("maximal compressive
+    LE")."""
+    F = _deformation_gradient_on_mesh(mesh, displacement_m, 2)
     ev = np.linalg.eigvalsh(np.swapaxes(F, -1, -2) @ F)[..., 0]
     return 0.5 * np.log(ev.min(axis=1))
+
+
+def element_jacobian_range(mesh, displacement_m: np.ndarray, intorder: int = 4):
+    """Per tetrahedron (min, max) of det F over degree-``intorder`` quadrature points: a
+    distortion check finer than the solve's degree-2 points. Why: the mean-dilatation soft
+    tissue enforces only each element's mean J; measured on the coarse finger at 15 N, soft
+    elements range from J = −0.34 to 3.3 inside at degree 4 while every degree-2 point is
+    positive, which makes the strain figures of such elements unreliable."""
+    J = np.linalg.det(_deformation_gradient_on_mesh(mesh, displacement_m, intorder))
+    return J.min(axis=1), J.max(axis=1)
 
 
 def joint_rotations(q: np.ndarray, layout) -> dict[str, float]:

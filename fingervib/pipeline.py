@@ -166,6 +166,7 @@ def summary_entry(sweep: SweepResult) -> dict:
                          "T_at_f_min": round(float(sweep.T[s][0]), 6)} for s in SEGMENTS},
         **{k: sweep.meta[k] for k in ("max_contact_pressure_Pa", "max_compressive_log_strain",
                                       "max_compressive_log_strain_per_segment",
+                                      "soft_tissue_det_F_range",
                                       "newton_iterations", "load_steps", "cutbacks",
                                       "preload_s", "moments_Nm", "n_contact_nodes")
            if k in sweep.meta},
@@ -370,6 +371,27 @@ def preload_summary(state) -> dict:
             "n_contact_nodes": int(state.n_in_contact)}
 
 
+#: below this smallest det F (soft tissue, degree-4 points) the preload's strains are flagged
+DISTORTION_J_MIN = 0.1
+
+
+def distortion_summary(mesh, state) -> dict:
+    """``soft_tissue_det_F_range`` of a preloaded state at degree-4 quadrature points
+    (``fe_core.preload.element_jacobian_range``), logged as a warning when its minimum is below
+    ``DISTORTION_J_MIN``: the element shapes, not the tissue, then set the strain peaks."""
+    from fe_core.preload import element_jacobian_range
+    jmin, jmax = element_jacobian_range(mesh, state.displacement_m)
+    names = np.asarray(mesh.group_names)[np.asarray(mesh.element_group)]
+    soft = np.char.startswith(names.astype(str), "soft_")
+    lo, hi = float(jmin[soft].min()), float(jmax[soft].max())
+    if lo < DISTORTION_J_MIN:
+        log(f"warning: preload {grip_label(state.grip_force_N)} N: soft-tissue elements are "
+            f"distorted inside (det F from {lo:.3g} to {hi:.3g} at degree-4 points, "
+            f"{int(np.sum(jmin[soft] < DISTORTION_J_MIN))} elements below "
+            f"{DISTORTION_J_MIN}); strain and pressure peaks are unreliable on this mesh")
+    return {"soft_tissue_det_F_range": [round(lo, 4), round(hi, 4)]}
+
+
 def model_factory_for(config: Config, mesh, preset: str, grip_N: float,
                       cache: StageCache | None = None, preload: bool | None = None) -> ModelRecipe:
     """What the sweep solves at a grip level: the finger linearised about its preloaded state
@@ -388,7 +410,8 @@ def model_factory_for(config: Config, mesh, preset: str, grip_N: float,
         materials, palm, joints, contact = _fe_params(config)
         model = linearise(state, mesh, materials, palm, joints, contact)
         model.meta["contact_model"] = "linearised about the moment-driven preload (sticking contact)"
-        model.meta.setdefault("summary", {}).update(preload_summary(state))
+        model.meta.setdefault("summary", {}).update(preload_summary(state),
+                                                    **distortion_summary(mesh, state))
         return model
     return ModelRecipe(("preload", float(grip_N)), build)
 

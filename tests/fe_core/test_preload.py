@@ -103,6 +103,10 @@ def test_element_log_strain_of_a_homogeneous_deformation(mesh):
     np.testing.assert_allclose(le, np.log(0.8), rtol=0, atol=1e-12)
     with pytest.raises(ValueError, match="DOFs"):
         element_min_principal_log_strain(mesh, u[:-3])
+    from fe_core.preload import element_jacobian_range
+    jmin, jmax = element_jacobian_range(mesh, u)                     # det F = 1.05 · 0.8
+    np.testing.assert_allclose(jmin, 0.84, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(jmax, 0.84, rtol=0, atol=1e-12)
     z0 = 0.5 * (mesh.points[:, 2].min() + mesh.points[:, 2].max())
     cut, polys = tet_plane_section(mesh.points, mesh.tets, z0)
     assert len(cut) > 100 and all(len(p) in (3, 4) for p in polys)

@@ -187,6 +187,10 @@ def test_cli_sweep_with_preload_writes_issue4_outputs(world, tmp_path):
     assert entry["max_compressive_log_strain"] == pytest.approx(
         state.max_compressive_log_strain, rel=1e-3)
     assert entry["newton_iterations"] > 0 and entry["load_steps"] > 0 and entry["preload_s"] > 0
+    # the distortion check is reported (measured on this state: det F from −0.34 to 3.3 at
+    # degree-4 points in the soft tissue, hence the warning)
+    lo, hi = entry["soft_tissue_det_F_range"]
+    assert lo < 0.1 < 1.0 < hi
     for s in sm.SEGMENTS:   # T → 1 at low frequency is reported, and the curve is finite
         assert np.isfinite(entry["segments"][s]["peak_T"]) and entry["segments"][s]["T_at_f_min"] > 0
     vtu = meshio.read(out / "preload_15N.vtu")
