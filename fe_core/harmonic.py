@@ -171,9 +171,9 @@ def solve_harmonic(model: SecondOrderModel, freqs_Hz, backend: str = "auto",
         if k in keep:
             fields[keep[k]] = U
 
+    workers = int(min(workers, max(1, freqs.size // 2)))
     bar = tqdm(total=freqs.size, disable=not progress, unit="freq",
                desc=f"harmonic ({name}, {n} DOF{f', {workers} workers' if workers > 1 else ''})")
-    workers = int(min(workers, max(1, freqs.size // 2)))
     if workers == 1:
         sol = _SweepSolver(model, name)
         try:
@@ -196,9 +196,10 @@ def solve_harmonic(model: SecondOrderModel, freqs_Hz, backend: str = "auto",
                 futs = [ex.submit(_worker_solve, [(int(k), float(freqs[k]), int(k) in keep)
                                                   for k in b]) for b in blocks]
                 for fu in as_completed(futs):
-                    for k, y, U, tf, ts in fu.result():
+                    done = fu.result()
+                    for k, y, U, tf, ts in done:
                         store(k, y, U, tf, ts)
-                    bar.update(len(fu.result()))
+                    bar.update(len(done))
         finally:
             bar.close()
     return FrequencyResponse(freqs_Hz=freqs, Y=Y, input_names=tuple(model.input_names),

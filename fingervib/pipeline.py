@@ -324,17 +324,14 @@ def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: Stage
 
     try:
         states = preload_to_grips(setup, levels, on_level=store)
-    except GripNotReachedError as exc:
-        for g in levels:
-            if g not in stored:
-                from fingervib.cache import atomic_write_text
-                atomic_write_text(_unreachable_path(_preload_path(config, mesh, preset, g, cache)),
-                                  json.dumps({"grip_N": g, "reason": str(exc)}, indent=1))
-        if float(grip_N) in stored:
-            log(f"preload: {exc}")
-            return stored[float(grip_N)]
-        raise
     except Exception as exc:
+        if isinstance(exc, GripNotReachedError):   # remember it: a rerun would end the same
+            from fingervib.cache import atomic_write_text
+            for g in levels:
+                if g not in stored:
+                    atomic_write_text(
+                        _unreachable_path(_preload_path(config, mesh, preset, g, cache)),
+                        json.dumps({"grip_N": g, "reason": str(exc)}, indent=1))
         if float(grip_N) in stored:  # another level failed after this one was found
             log(f"preload: {type(exc).__name__}: {exc}")
             return stored[float(grip_N)]

@@ -495,6 +495,19 @@ def assembled_statespace(rom, config, shaker: bool = False, link_direction=None)
                  name="finger_palm_assembly")
 
 
+def assembled_error_pct_of_peak(sys, direct) -> np.ndarray:
+    """|G − Y| in % of each channel's peak, (n_freq, 9, 3): the assembled system's
+    handle_acc → segment-acceleration channels (``transmissibility_channels``) against a
+    direct monolithic solve ``direct`` (``fe_core.harmonic.FrequencyResponse``, its first 9
+    outputs the segment motions). Each peak is the larger of the two models' on a dense
+    10–5000 Hz grid and the solved frequencies."""
+    from fe_core.rom import curve_peaks
+    G = transmissibility_channels(sys, direct.freqs_Hz)
+    Y = direct.Y[:, :9, :]
+    dense = transmissibility_channels(sys, np.geomspace(10, 5000, 300))
+    return np.abs(G - Y) / np.maximum(curve_peaks(dense), curve_peaks(Y)) * 100
+
+
 def transmissibility_channels(sys, f_hz) -> np.ndarray:
     """(K, 9, 3) complex: segment acceleration outputs per handle acceleration input of an
     :func:`assembled_statespace` (prescribed handle) at ``f_hz``."""

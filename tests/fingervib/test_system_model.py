@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 
 from fe_core.harmonic import solve_harmonic, transmissibility
-from fe_core.rom import curve_peaks
 from fingervib import pipeline, system_model as sm
 from fingervib.cache import StageCache
 from fingervib.config import load_config
@@ -103,11 +102,7 @@ def test_assembled_bode_matches_monolithic_direct_solve(fe, direct):
     cfg, _, _, rom = fe
     sys = sm.assembled_statespace(rom, cfg)
     assert sys.ninputs == 3 and "distal_acc_x" in sys.output_labels
-    G = sm.transmissibility_channels(sys, direct.freqs_Hz)
-    Y = direct.Y[:, :9, :]
-    dense = sm.transmissibility_channels(sys, np.geomspace(10, 5000, 300))
-    pk = np.maximum(curve_peaks(dense), curve_peaks(Y))
-    err = np.abs(G - Y) / pk * 100
+    err = sm.assembled_error_pct_of_peak(sys, direct)
     lo = direct.freqs_Hz <= 1000
     # the palm loop reshapes the finger's curve errors a little (measured 0.78 % at 60 Hz with
     # 0.78 % stated): allow 25 % on top of the stated figure

@@ -21,7 +21,6 @@ import pytest
 
 from fe_core.harmonic import solve_harmonic, transmissibility
 from fe_core.preload import PreloadState, equilibrium_check
-from fe_core.rom import curve_peaks
 from fingervib import pipeline, system_model as sm
 from fingervib.cache import StageCache
 from fingervib.config import config_from_dict
@@ -108,14 +107,8 @@ def test_preloaded_bode_matches_monolithic_direct_solve(world, levels, grip):
     palm loop's reshaping (as in test_system_model)."""
     cfg = world[0]
     _, rom, direct = levels[grip]
-    from lumped.palm_arm import link_direction_from_point
-    link = link_direction_from_point(rom.meta["palm_point_m"])
-    sys = sm.assembled_statespace(rom, cfg, link_direction=link)
-    G = sm.transmissibility_channels(sys, direct.freqs_Hz)
-    Y = direct.Y[:, :9, :]
-    dense = sm.transmissibility_channels(sys, np.geomspace(10, 5000, 300))
-    pk = np.maximum(curve_peaks(dense), curve_peaks(Y))
-    err = np.abs(G - Y) / pk * 100
+    sys = sm.assembled_statespace(rom, cfg)   # palm links of the FE model (rom.meta)
+    err = sm.assembled_error_pct_of_peak(sys, direct)
     lo = direct.freqs_Hz <= 1000
     assert err[lo].max() <= rom.error_pct["10_1000Hz"] * 1.25, err[lo].max()
     assert err[~lo].max() <= rom.error_pct["1_5kHz"] * 1.25, err[~lo].max()
@@ -144,8 +137,7 @@ def test_preloaded_cosim_matches_monolithic_direct_within_2_percent(world, level
     e = np.asarray(cfg.excitation.direction, complex)
     k = np.arange(COSIM_FREQS.size)
     T = {s: transmissibility(direct.point(s)[k], e) for s in sm.SEGMENTS}
-    from lumped.palm_arm import link_direction_from_point
-    link = link_direction_from_point(rom.meta["palm_point_m"])
+    link = pipeline.palm_link_direction(rom)
     res = sm.cosim_check(fmu_path, cfg, grip, T, COSIM_FREQS, link_direction=link)
     assert res["converged"].all()
     G = sm.transmissibility_channels(sm.assembled_statespace(rom, cfg, link_direction=link),
@@ -209,8 +201,7 @@ def test_cosim_coupling_error_falls_with_the_step(world, levels, fmu_path, grip)
     cfg = world[0]
     _, rom, _ = levels[grip]
     e = np.asarray(cfg.excitation.direction, complex)
-    from lumped.palm_arm import link_direction_from_point
-    link = link_direction_from_point(rom.meta["palm_point_m"])
+    link = pipeline.palm_link_direction(rom)
     f = np.array([1000.0])
     G = sm.transmissibility_channels(sm.assembled_statespace(rom, cfg, link_direction=link), f)
     Tb = transmissibility(G[:, 6:9, :], e)                    # proximal
