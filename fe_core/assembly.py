@@ -217,6 +217,27 @@ def _group_basis(mesh, elem, idx, intorder, dofs):
     return Basis(mesh, elem, elements=idx, intorder=intorder, dofs=dofs, disable_doflocs=True)
 
 
+def _p1disc_volumetric(mesh, elem, idx, basis) -> sp.csr_matrix:
+    """Σ_e G_eᵀ M_e⁻¹ G_e (multiply by K): ∫ (Π div u)(Π div v) dV with Π the L² projection
+    on linear functions in each element (P2–P1disc with the pressure condensed), G_e[k, a] =
+    ∫_e ψ_k div N_a, M_e[k, l] = ∫_e ψ_k ψ_l, ψ the element's barycentric coordinates. The
+    small-strain limit of ``fe_core.hyperelastic``'s ``pressure_order=1`` (tested)."""
+    bq = _group_basis(mesh, elem, idx, 2, basis.dofs)           # degree 2: exact for ψ ψ, ψ div N
+    X = np.asarray(bq.X)
+    psi = np.vstack([1.0 - X.sum(axis=0), X])                    # (4, Q)
+    dvg = np.stack([phi[0].grad[0, 0] + phi[0].grad[1, 1] + phi[0].grad[2, 2]
+                    for phi in bq.basis])                        # (n_loc, E, Q)
+    dx = np.asarray(bq.dx)                                       # (E, Q)
+    G = np.einsum("eq,kq,aeq->eka", dx, psi, dvg, optimize=True)
+    M = np.einsum("eq,kq,lq->ekl", dx, psi, psi, optimize=True)
+    Kloc = np.einsum("eka,ekb->eab", G, np.linalg.solve(M, G), optimize=True)
+    dofs = np.asarray(bq.element_dofs).T                         # (E, n_loc)
+    E, n = dofs.shape
+    rows = np.broadcast_to(dofs[:, :, None], (E, n, n)).ravel()
+    cols = np.broadcast_to(dofs[:, None, :], (E, n, n)).ravel()
+    return sp.csr_matrix((Kloc.ravel(), (rows, cols)), shape=(basis.N, basis.N))
+
+
 def assemble(mesh: MeshTet,
              element_group: np.ndarray,
              group_names: Sequence[str],
@@ -233,8 +254,10 @@ def assemble(mesh: MeshTet,
     group_names : names of the groups; each name present in the mesh needs a material.
     materials : group name -> ``LinearElastic`` or ``MooneyRivlin`` (SI).
     order : 1 (P1) or 2 (P2).
-    volumetric : 'full' (exact ∫ K div u div v) or 'mean' (one-point rule = P2–P0 mixed,
-        locking-free for nearly incompressible groups; identical to 'full' for P1).
+    volumetric : 'full' (exact ∫ K div u div v), 'mean' (one-point rule = P2–P0 mixed,
+        locking-free for nearly incompressible groups; identical to 'full' for P1) or
+        'p1disc' (Mooney–Rivlin groups with the linear discontinuous pressure of the preload,
+        ``fe_core.hyperelastic`` ``pressure_order=1``; linear elastic groups as 'mean').
     rayleigh_volumetric : apply β to K_vol too (True, eq. 6 literally) or to K_dev only.
     """
     import time
@@ -243,8 +266,8 @@ def assemble(mesh: MeshTet,
     if element_group.shape != (mesh.t.shape[1],):
         raise ValueError(f"element_group has shape {element_group.shape}, "
                          f"expected ({mesh.t.shape[1]},)")
-    if volumetric not in ("full", "mean"):
-        raise ValueError(f"volumetric must be 'full' or 'mean', got {volumetric!r}")
+    if volumetric not in ("full", "mean", "p1disc"):
+        raise ValueError(f"volumetric must be 'full', 'mean' or 'p1disc', got {volumetric!r}")
     elem = element(order)
     q = quadrature_orders(order)
     basis = Basis(mesh, elem, intorder=q["mass"])
@@ -268,9 +291,12 @@ def assemble(mesh: MeshTet,
         tm = time.perf_counter()
         bk = _group_basis(mesh, elem, idx, q["stiffness"], basis.dofs)
         Kdev = shear * asm(unit_deviatoric, bk)
-        if volumetric == "mean" and order > 1:
-            bk = _group_basis(mesh, elem, idx, q["volumetric_mean"], basis.dofs)
-        Kvol = bulk * asm(unit_volumetric, bk)
+        if volumetric == "p1disc" and order > 1 and isinstance(m, mat.MooneyRivlin):
+            Kvol = bulk * _p1disc_volumetric(mesh, elem, idx, basis)
+        else:
+            if volumetric in ("mean", "p1disc") and order > 1:
+                bk = _group_basis(mesh, elem, idx, q["volumetric_mean"], basis.dofs)
+            Kvol = bulk * asm(unit_volumetric, bk)
         timings["mass"] += tm - ts
         timings["stiffness"] += time.perf_counter() - tm
         r = m.rayleigh

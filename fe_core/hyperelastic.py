@@ -43,6 +43,18 @@ uniaxial compression of a K/μ = 6·10⁵ block in one step and 3 iterations, wh
 mean-dilatation form needed 13 cutbacks for 30 %. Use it for the preload; condensing its
 tangent per element gives exactly the mean-dilatation tangent (tested).
 
+``mixed_up`` with ``pressure_order=1`` (P2–P1disc): the pressure is linear in each element
+and discontinuous between elements (four unknowns per element, still condensable element by
+element), so the constraint is that the *best linear fit* of J − 1 over each element vanishes,
+not only its mean. Why: P2–P0 leaves every zero-mean variation of J inside an element free of
+bulk energy, and under the grip's ~100 kPa pressure the initial-stress term drives exactly such
+modes — measured on the coarse finger at 15 N: det F from −0.34 to 3.3 at degree-4 points inside
+single soft-tissue elements whose mean J is 1, 68 elements with λ_min < 0.2, and the grip ramp
+snapping back near 16 N. The price, measured on the cantilever below: P2–P1disc is as stiff as
+plain P2 on a coarse mesh (0.87 of the incompressible deflection at 10 × 2 × 2 cells, 0.94 at
+20 × 4 × 4, the same for K/μ = 10² and 10⁷: not locking, first-order convergent), where P2–P0
+gives 1.01 / 0.98.
+
 The pressure is p = U'(θ) (Pa, positive in tension). On P1 the element-constant pressure is
 plain P1 (J is element-constant) and locks: a K/μ = 10⁵ cantilever reaches 1.6 % of the
 incompressible beam deflection with P1, 87 % with plain P2 and 101.5 % with P2 + element
@@ -73,7 +85,8 @@ __all__ = [
     "mr_energy", "mr_stress", "mr_tangent", "mr_iso_tangent", "cauchy_stress",
     "svk_energy", "svk_stress", "small_strain_energy", "small_strain_stress", "lame",
     "complex_step_tangent", "linear_tangent", "element_group", "group_response",
-    "assemble_internal", "deformation_gradient", "n_unknowns",
+    "assemble_internal", "deformation_gradient", "n_unknowns", "equilibrium_pressure",
+    "condensed_response",
 ]
 
 
@@ -307,8 +320,12 @@ class ElementGroup:
     formulation: Formulation = "mean_dilatation"
     kinematics: Kinematics = "svk"
     name: str = ""
-    pressure_dofs: np.ndarray | None = None   # (E,) global index of p̂_e ("mixed_up" only)
-    pressure_scale: np.ndarray | None = None  # (E,) κ_e (Pa/m): p_e = κ_e p̂_e
+    pressure_dofs: np.ndarray | None = None   # (E,) or (E, n_p) global indices of p̂ ("mixed_up")
+    pressure_scale: np.ndarray | None = None  # (E,) κ_e (Pa/m): p = κ_e p̂
+    # (Q, n_p) pressure shape functions ψ_k at the quadrature points (same reference points in
+    # every element): (Q, 1) ones for the element-constant pressure, the four barycentric
+    # coordinates for the linear discontinuous one. None ≡ element-constant.
+    pressure_basis: np.ndarray | None = None
 
     def __post_init__(self):
         if isinstance(self.material, LinearElastic) and self.formulation != "displacement":
@@ -318,19 +335,44 @@ class ElementGroup:
             raise ValueError("formulation='mixed_up' needs pressure_dofs and pressure_scale")
         if not isinstance(self.material, (LinearElastic, MooneyRivlin)):
             raise TypeError(f"unsupported material {type(self.material).__name__}")
+        if self.formulation == "mixed_up":
+            n_p = self.pressure_shape.shape[1]
+            pd = self.pressure_dofs.reshape(len(self.dofs), -1)
+            if pd.shape[1] != n_p or self.pressure_shape.shape[0] != self.grad.shape[1]:
+                raise ValueError(f"pressure dofs {self.pressure_dofs.shape} and pressure basis "
+                                 f"{self.pressure_shape.shape} do not match "
+                                 f"{self.grad.shape[1]} quadrature points")
+
+    @property
+    def pressure_shape(self) -> np.ndarray:
+        """(Q, n_p) pressure shape functions at the quadrature points."""
+        if self.pressure_basis is None:
+            return np.ones((self.grad.shape[1], 1))
+        return self.pressure_basis
+
+    @property
+    def pressure_order(self) -> int:
+        """0: element-constant pressure (P2–P0); 1: linear discontinuous (P2–P1disc)."""
+        return 0 if self.pressure_shape.shape[1] == 1 else 1
 
 
 def element_group(basis, material, elements: np.ndarray | None = None,
                   formulation: Formulation | None = None, kinematics: Kinematics = "svk",
-                  name: str = "", pressure_dof_offset: int | None = None) -> ElementGroup:
+                  name: str = "", pressure_dof_offset: int | None = None,
+                  pressure_order: int = 0) -> ElementGroup:
     """Build an ElementGroup from a *scalar* skfem ``Basis`` (ElementTetP1 or ElementTetP2).
 
     ``elements`` selects a subset of the basis' elements (e.g. one material group). The default
     formulation is mean dilatation for Mooney–Rivlin and displacement for linear elastic.
     ``formulation="mixed_up"`` appends one pressure unknown per element at global indices
     ``pressure_dof_offset + arange(E)`` (by default right after the 3·N displacement DOFs; pass
-    the running offset when several mixed groups share one vector).
+    the running offset when several mixed groups share one vector). ``pressure_order=1`` makes
+    that pressure linear and discontinuous (four unknowns per element, ordered element by
+    element; see the module docstring for why).
     """
+    if pressure_order not in (0, 1):
+        raise ValueError(f"pressure_order = {pressure_order}: 0 (element-constant) or 1 "
+                         "(linear discontinuous)")
     if formulation is None:
         formulation = "mean_dilatation" if isinstance(material, MooneyRivlin) else "displacement"
     sel = slice(None) if elements is None else np.asarray(elements)
@@ -339,10 +381,17 @@ def element_group(basis, material, elements: np.ndarray | None = None,
     grad = np.transpose(grad, (2, 3, 0, 1))[sel]                     # (E, Q, n_loc, 3)
     weights = np.asarray(basis.dx)[sel]
     dofs = (3 * nodes[:, :, None] + np.arange(3)).reshape(len(nodes), -1)
-    pdofs = kappa = None
+    pdofs = kappa = pbasis = None
     if formulation == "mixed_up":
         off = 3 * basis.N if pressure_dof_offset is None else int(pressure_dof_offset)
-        pdofs = off + np.arange(len(nodes))
+        if pressure_order == 0:
+            pdofs = off + np.arange(len(nodes))
+        else:
+            # ψ_k = barycentric coordinates of the reference quadrature points: the P1 hat
+            # functions of the element's vertices, here not shared between elements
+            X = np.asarray(basis.X)                                  # (3, Q) reference coords
+            pbasis = np.ascontiguousarray(np.vstack([1.0 - X.sum(axis=0), X]).T)   # (Q, 4)
+            pdofs = off + np.arange(4 * len(nodes)).reshape(-1, 4)
         # κ_e = μ / h_e makes p̂ a length and the pressure rows/columns N and N/m, the units
         # and magnitude of the displacement block: the residual norm and the LU pivoting
         # then treat both fields alike
@@ -351,7 +400,7 @@ def element_group(basis, material, elements: np.ndarray | None = None,
     return ElementGroup(dofs=dofs, grad=np.ascontiguousarray(grad),
                         weights=np.ascontiguousarray(weights), material=material,
                         formulation=formulation, kinematics=kinematics, name=name,
-                        pressure_dofs=pdofs, pressure_scale=kappa)
+                        pressure_dofs=pdofs, pressure_scale=kappa, pressure_basis=pbasis)
 
 
 def n_unknowns(basis, groups: Sequence[ElementGroup]) -> int:
@@ -496,57 +545,136 @@ def group_response(group: ElementGroup, u: np.ndarray, need_tangent: bool = True
                          pressure)
 
 
-def _mixed_response(group, u, F, J, min_J, need_tangent, split=False):
-    """Two-field u–p (element-constant p) of the same split energy (perturbed Lagrangian)::
-
-        Π(u, p) = Σ_e [ ∫ W_iso dV + V_e ( p_e (θ_e(u) − 1) − U*(p_e) ) ],
-        U*(p) = p d − U(1 + d) with U'(1 + d) = p      (Legendre transform of U)
-
-    Stationarity in p gives p = U'(θ): the converged u equals the mean-dilatation solution and
-    the condensed tangent (K_uu − K_up K_pp⁻¹ K_pu per element) equals its tangent. Newton on
-    (u, p) keeps p as the linearised constraint multiplier instead of K (θ(u) − 1), whose
-    quadratic remainder, multiplied by K/μ ~ 10⁵, shrinks the convergence radius of the
-    pure-displacement Newton to strain increments of ~10⁻².
-    Unknown p̂_e = p_e / κ_e; residual rows κ_e ∂Π/∂p_e (N), tangent blocks
-    K_up = κ g_e, K_pp = −κ² V_e / U''(θ).
-    """
+def _mixed_local(group, u_disp, F, J, p_e, need_tangent):
+    """Element-local pieces of the u–p functional at displacement F(u) and pressures p_e
+    (E, n_p) in Pa (unscaled). Returns energy, fu (E, n), fp (E, n_p) in Pa·m³ (= ∂Π/∂p),
+    and if ``need_tangent`` Kiso (E, n, n), Kgeo (E, n, n) = ∫ p (1/J)(c c − c c) dV,
+    Gup (E, n, n_p) = ∂fu/∂p, Kpp (E, n_p, n_p) = ∂fp/∂p."""
     mat = group.material
-    ndof = len(u)
     w = group.weights
     E, n = group.dofs.shape
-    V = w.sum(axis=1)
-    theta = np.sum(w * J, axis=1) / V
-    kap = group.pressure_scale
-    p = kap * np.asarray(u)[group.pressure_dofs]
-    d = _vol_strain_of_pressure(p, mat)
-    Ustar = p * d - vol_energy(1.0 + d, mat)
+    psi = group.pressure_shape                           # (Q, n_p)
+    pq = p_e @ psi.T                                     # (E, Q) pressure at quad points
+    d = _vol_strain_of_pressure(pq, mat)
+    Ustar = pq * d - vol_energy(1.0 + d, mat)
     cof = cof3(F)
-    c = np.einsum("eqiJ,eqaJ->eqai", cof, group.grad, optimize=True)
-    g = np.einsum("eq,eqai->eai", w, c).reshape(E, n)
+    c = np.einsum("eqiJ,eqaJ->eqai", cof, group.grad, optimize=True).reshape(E, -1, n)
     P_iso = mr_iso_stress(F, mat)
-    energy = float(np.sum(w * mr_iso_energy(F, mat)) + np.sum(V * (p * (theta - 1.0) - Ustar)))
+    energy = float(np.sum(w * mr_iso_energy(F, mat)) + np.sum(w * (pq * (J - 1.0) - Ustar)))
     fu = np.einsum("eq,eqiJ,eqaJ->eai", w, P_iso, group.grad, optimize=True).reshape(E, n) \
-        + p[:, None] * g
-    fp = kap * V * (theta - 1.0 - d)
-    dofs = np.concatenate([group.dofs, group.pressure_dofs[:, None]], axis=1)
-    f = _scatter_vec(dofs, np.concatenate([fu, fp[:, None]], axis=1), ndof)
+        + np.einsum("eq,eqa->ea", w * pq, c)
+    fp = np.einsum("eq,qk->ek", w * (J - 1.0 - d), psi)
+    if not need_tangent:
+        return energy, fu, fp, None, None, None, None
+    Kiso = _stiffness(group, mr_iso_tangent(F, mat), w)
+    c4 = c.reshape(E, -1, n // 3, 3)
+    wpJ = w * pq / J
+    Kgeo = (np.einsum("eq,eqai,eqbk->eaibk", wpJ, c4, c4, optimize=True)
+            - np.einsum("eq,eqbi,eqak->eaibk", wpJ, c4, c4, optimize=True)).reshape(E, n, n)
+    Gup = np.einsum("eq,eqa,qk->eak", w, c, psi, optimize=True)
+    Kpp = -np.einsum("eq,qk,ql->ekl", w / vol_d2U(1.0 + d, mat), psi, psi, optimize=True)
+    return energy, fu, fp, Kiso, Kgeo, Gup, Kpp
+
+
+def _mixed_response(group, u, F, J, min_J, need_tangent, split=False):
+    """Two-field u–p (element-wise pressure field p(X) = Σ_k ψ_k p_k) of the split energy
+    (perturbed Lagrangian)::
+
+        Π(u, p) = Σ_e [ ∫ W_iso dV + ∫ ( p (J − 1) − U*(p) ) dV ],
+        U*(p) = p d − U(1 + d) with U'(1 + d) = p      (Legendre transform of U)
+
+    Stationarity in p: ∫ ψ_k (J − 1 − d(p)) dV = 0, the dilatation J − 1 projected on the
+    pressure space (its element mean for P0, its best linear fit for P1disc). For P0 the
+    converged u equals the mean-dilatation solution and the condensed tangent (K_uu − K_up
+    K_pp⁻¹ K_pu per element) equals its tangent. Newton on (u, p) keeps p as the linearised
+    constraint multiplier instead of K (θ(u) − 1), whose quadratic remainder, multiplied by
+    K/μ ~ 10⁵, shrinks the convergence radius of the pure-displacement Newton to strain
+    increments of ~10⁻².
+    Unknowns p̂ = p / κ_e; residual rows κ_e ∂Π/∂p_k (N), tangent blocks K_up = κ ∂fu/∂p,
+    K_pp = κ² ∂fp/∂p (= −κ² V_e / U''(θ) for P0).
+    """
+    ndof = len(u)
+    E, n = group.dofs.shape
+    kap = group.pressure_scale
+    pdofs = group.pressure_dofs.reshape(E, -1)
+    n_p = pdofs.shape[1]
+    p_e = kap[:, None] * np.asarray(u)[pdofs]
+    energy, fu, fp, Kiso_loc, Kgeo, Gup, Kpp = _mixed_local(group, u, F, J, p_e, need_tangent)
+    dofs = np.concatenate([group.dofs, pdofs], axis=1)
+    f = _scatter_vec(dofs, np.concatenate([fu, kap[:, None] * fp], axis=1), ndof)
     K = K_iso = K_vol = None
     if need_tangent:
-        Kiso_loc = _stiffness(group, mr_iso_tangent(F, mat), w)
-        wJ = w / J
-        H = (np.einsum("eq,eqai,eqbk->eaibk", wJ, c, c, optimize=True)
-             - np.einsum("eq,eqbi,eqak->eaibk", wJ, c, c, optimize=True)).reshape(E, n, n)
-        Kl = np.zeros((E, n + 1, n + 1))
-        Kl[:, :n, :n] = p[:, None, None] * H
-        Kl[:, :n, n] = kap[:, None] * g
-        Kl[:, n, :n] = kap[:, None] * g
-        Kl[:, n, n] = -kap ** 2 * V / vol_d2U(1.0 + d, mat)
+        Kl = np.zeros((E, n + n_p, n + n_p))
+        Kl[:, :n, :n] = Kgeo
+        Kl[:, :n, n:] = kap[:, None, None] * Gup
+        Kl[:, n:, :n] = np.swapaxes(Kl[:, :n, n:], 1, 2)
+        Kl[:, n:, n:] = kap[:, None, None] ** 2 * Kpp
         if split:
             K_vol = _scatter_mat(dofs, Kl, ndof)
             K_iso = _scatter_mat(group.dofs, Kiso_loc, ndof)
         Kl[:, :n, :n] += Kiso_loc
         K = _scatter_mat(dofs, Kl, ndof)
-    return GroupResponse(energy, f, K, K_iso, K_vol, min_J, p)
+    return GroupResponse(energy, f, K, K_iso, K_vol, min_J, _mean_pressure(group, p_e))
+
+
+def _mean_pressure(group, p_e):
+    """(E,) element-mean pressure (Pa) from the (E, n_p) pressure coefficients."""
+    w = group.weights
+    return np.einsum("eq,ek,qk->e", w, p_e, group.pressure_shape) / w.sum(axis=1)
+
+
+def equilibrium_pressure(group: ElementGroup, u: np.ndarray, iters: int = 30) -> np.ndarray:
+    """(E, n_p) pressures (Pa) that make a mixed group stationary in p at displacement u:
+    ∫ ψ_k (J − 1 − d(p)) dV = 0 element by element (Newton; linear in p up to the D2 term).
+    These are the pressures of any equilibrium of the u–p problem, so a state can be stored
+    and linearised by its displacement alone."""
+    F = deformation_gradient(group, u)
+    J = det3(F)
+    E = len(group.dofs)
+    psi = group.pressure_shape
+    n_p = psi.shape[1]
+    mat = group.material
+    w = group.weights
+    # first guess from the quadratic part of U: d = p D1 / 2
+    M = np.einsum("eq,qk,ql->ekl", w, psi, psi)
+    p = np.linalg.solve(M, np.einsum("eq,qk->ek", w * (J - 1.0), psi)[..., None])[..., 0] \
+        * (2.0 / mat.D1_per_Pa)
+    for _ in range(iters):
+        pq = p @ psi.T
+        d = _vol_strain_of_pressure(pq, mat)
+        r = np.einsum("eq,qk->ek", w * (J - 1.0 - d), psi)
+        Kpp = -np.einsum("eq,qk,ql->ekl", w / vol_d2U(1.0 + d, mat), psi, psi)
+        dp = np.linalg.solve(Kpp, r[..., None])[..., 0]
+        p = p - dp
+        if np.all(np.abs(dp) <= 1e-12 * (np.abs(p) + 1.0)):
+            break
+    return p.reshape(E, n_p)
+
+
+def condensed_response(group: ElementGroup, u: np.ndarray, split: bool = True
+                       ) -> GroupResponse:
+    """A ``mixed_up`` group with its pressures eliminated element by element at displacement u
+    (length 3·N or longer; only the displacement DOFs are read): p from
+    ``equilibrium_pressure``, tangent K_uu − K_up K_pp⁻¹ K_pu on the displacement DOFs, split
+    into the isochoric part and the volumetric part (pressure geometric term + condensed
+    constraint). For P0 this is exactly the ``mean_dilatation`` response (tested). Used to
+    linearise a preloaded state in the discretisation it was solved in."""
+    if group.formulation != "mixed_up":
+        raise ValueError(f"group {group.name!r} is {group.formulation!r}, not 'mixed_up'")
+    ndof = len(u)
+    F = deformation_gradient(group, u)
+    J = det3(F)
+    min_J = float(J.min()) if J.size else 1.0
+    if not np.all(J > 0):
+        raise ElementInversionError(f"group {group.name!r}: det F ≤ 0 (min {min_J:.3g})")
+    p_e = equilibrium_pressure(group, u)
+    energy, fu, fp, Kiso, Kgeo, Gup, Kpp = _mixed_local(group, u, F, J, p_e, True)
+    Kc = Kgeo - Gup @ np.linalg.solve(Kpp, np.swapaxes(Gup, 1, 2))
+    K_iso = _scatter_mat(group.dofs, Kiso, ndof)
+    K_vol = _scatter_mat(group.dofs, Kc, ndof)
+    return GroupResponse(energy, _scatter_vec(group.dofs, fu, ndof), K_iso + K_vol,
+                         K_iso if split else None, K_vol if split else None, min_J,
+                         _mean_pressure(group, p_e))
 
 
 def assemble_internal(groups: Sequence[ElementGroup], u: np.ndarray, need_tangent: bool = True

@@ -8,9 +8,10 @@ solve and the ROM work unchanged::
 
 Stiffness (total Lagrangian, tangent at the deformed base state u*):
 - every group's consistent tangent ∂f_int/∂u at u* (material + geometric, i.e. initial-stress
-  terms), soft tissue condensed per element (mean dilatation, which equals the condensed mixed
-  u–p tangent of the preload) and split into K_vol,g (volumetric, U''(θ)/V g⊗g + U'(θ) H, the
-  pressure's geometric term included) and K_iso,g (isochoric: ∂P_iso/∂F, material and
+  terms), soft tissue with the preload's element pressures (``PreloadState.pressure_order``:
+  linear discontinuous by default, constant for P0 states) condensed per element
+  (``fe_core.hyperelastic.condensed_response``; for P0 that is the mean-dilatation tangent) and
+  split into K_vol,g (volumetric: the condensed constraint and the pressure's geometric term) and K_iso,g (isochoric: ∂P_iso/∂F, material and
   geometric). The Prony series acts on shear only (eq. 3), so K_iso,g is weighted by
   w_g(ω) = g̃(ω)/g̃(0) (``fe_core.materials.deviatoric_weight_function`` of the long-term law the
   preload used: the static state is relaxed, the vibration sees the dynamic modulus).
@@ -59,7 +60,7 @@ from lumped.params import PalmArmParams
 
 from . import joints as jt
 from .assembly import assemble
-from .hyperelastic import element_group, group_response
+from .hyperelastic import condensed_response, element_group, group_response
 from .linear_model import SecondOrderModel
 from .materials import LinearElastic, MooneyRivlin, deviatoric_weight_function, is_viscoelastic
 from .model import ContactParams, JointParams, contact_force_operator, reduce_model, skfem_mesh
@@ -70,7 +71,7 @@ __all__ = ["linearise", "preloaded_fe", "preloaded_contact_springs"]
 
 
 def preloaded_fe(mesh, materials: Mapping, displacement_m: np.ndarray,
-                 rayleigh_volumetric: bool = True):
+                 rayleigh_volumetric: bool = True, pressure_order: int = 0):
     """``AssembledFE`` whose stiffness parts are the tangents at ``displacement_m``.
 
     M and C_rayleigh (and ``groups``) are the reference ones of ``fe_core.assembly.assemble``
@@ -87,7 +88,10 @@ def preloaded_fe(mesh, materials: Mapping, displacement_m: np.ndarray,
     from skfem import Basis, ElementTetP2
     used = {g: materials[g] for g in mesh.group_names if g in materials}
     sm = skfem_mesh(mesh)
-    fe = assemble(sm, mesh.element_group, mesh.group_names, used, order=2, volumetric="mean",
+    # the linear model of the same discretisation: M, Rayleigh C and (at u = 0) K equal
+    # fe_core.model's with this volumetric term
+    vol = "p1disc" if pressure_order == 1 else "mean"
+    fe = assemble(sm, mesh.element_group, mesh.group_names, used, order=2, volumetric=vol,
                   rayleigh_volumetric=rayleigh_volumetric)
     sbasis = Basis(sm, ElementTetP2(), intorder=2)
     if not np.array_equal(fe.basis.nodal_dofs, 3 * sbasis.nodal_dofs[0][None, :]
@@ -107,8 +111,11 @@ def preloaded_fe(mesh, materials: Mapping, displacement_m: np.ndarray,
         m = used[name]
         if isinstance(m, MooneyRivlin):
             lt = long_term_material(m)
-            grp = element_group(sbasis, lt, idx, formulation="mean_dilatation", name=name)
-            r = group_response(grp, u, need_tangent=True, split=True)
+            # the pressure space the preload was solved in, eliminated per element (for P0
+            # this is the mean-dilatation tangent, tested equal)
+            grp = element_group(sbasis, lt, idx, formulation="mixed_up", name=name,
+                                pressure_order=pressure_order)
+            r = condensed_response(grp, u, split=True)
             K_vol = K_vol + r.tangent_vol
             if is_viscoelastic(m):
                 K_dev[name] = r.tangent_iso.tocsr()
@@ -148,11 +155,12 @@ def finite_rotation_terms(state: PreloadState, mesh, materials: Mapping,
     geometric term Σ_f A_fᵀ H_f A_f is the face reactions' (internal forces at the slaved
     DOFs) work on the second derivative of the rotation (``fe_core.finite_rotation``).
     """
-    from .preload import build_preload
+    from .preload import PreloadParams, build_preload
     q = np.asarray(state.q, dtype=float)
     if not np.any(q):
         return None, None
-    setup = build_preload(mesh, materials, palm_arm, joints, contact)
+    setup = build_preload(mesh, materials, palm_arm, joints, contact,
+                          PreloadParams(pressure_order=state.pressure_order))
     prob = setup.problem
     if prob.rotations is None:
         return None, None
@@ -206,7 +214,8 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
         contact = ContactParams.from_covering(
             materials["covering"], normal_modulus_factor=contact.normal_modulus_factor,
             tangential_ratio=contact.tangential_ratio, thickness_m=contact.thickness_m)
-    fe = preloaded_fe(mesh, materials, state.displacement_m, rayleigh_volumetric)
+    fe = preloaded_fe(mesh, materials, state.displacement_m, rayleigh_volumetric,
+                      pressure_order=state.pressure_order)
     t1 = time.perf_counter()
     view = SimpleNamespace(points=mesh.points, skin_facets=mesh.skin_facets,
                            node_sets=dict(mesh.node_sets, contact=np.zeros(0, dtype=np.int64)),

@@ -116,6 +116,9 @@ __all__ = ["PreloadParams", "PreloadSetup", "PreloadState", "GripPreloadError",
 
 log = logging.getLogger(__name__)
 
+# Bump when a change alters the preloaded state for the same inputs (part of the cache key).
+PRELOAD_CODE_VERSION = "preload-1"
+
 SEGMENTS = ("distal", "middle", "proximal")
 SOFT_GROUPS = ("soft_distal", "soft_middle", "soft_proximal")
 GRIP_RANGE_N = (10.0, 60.0)
@@ -178,6 +181,8 @@ class PreloadParams:
                          ``stall_grip_rtol`` (Newton creeping along a limit point: measured on
                          the coarse finger at 16 N, 0.0003 rad per 60 s step)
     grip_rtol            root-search tolerance on the grip force (0.5 %)
+    pressure_order       soft-tissue pressure per element: 0 constant (P2–P0, default), 1
+                         linear discontinuous (P2–P1disc); ``fe_core.hyperelastic``
     backend              linear solver for Newton (``fe_core.solvers.factorize``)
     """
     moment_ratio: tuple[float, float, float] = (0.3, 1.0, 3.0)  # fingervib/default.toml
@@ -198,6 +203,7 @@ class PreloadParams:
     stall_grip_rtol: float = 0.002
     grip_rtol: float = 0.005
     max_root_iterations: int = 15
+    pressure_order: int = 0
     newton: NewtonOptions = field(default_factory=_default_newton)
     backend: str = "auto"
 
@@ -332,28 +338,93 @@ def covering_stiffness_ratio(mesh, materials: Mapping,
 # Linear solver for Newton
 # ----------------------------------------------------------------------------------------------
 
-def make_linear_solver(backend: str = "auto"):
+class _PressureCondensation:
+    """Static condensation of element-local pressure unknowns out of a Newton system.
+
+    ``blocks`` (n_blocks, n_p): the indices of each element's pressure unknowns; the pressure
+    rows couple only to their own element (block-diagonal K_pp, negative definite) and to the
+    element's displacements. The system [K_aa K_ap; K_pa K_pp] [x_a; x_p] = [b_a; b_p] is solved
+    as (K_aa − K_ap K_pp⁻¹ K_pa) x_a = b_a − K_ap K_pp⁻¹ b_p, x_p = K_pp⁻¹ (b_p − K_pa x_a):
+    the same Newton step, but the global factorisation sees no saddle-point pressure block.
+    Why (measured on the coarse finger): with four pressures per element the factorised u–p
+    tangent needed PARDISO's pivot perturbation, the steps were inexact, Newton stalled at
+    |R| ~ 10⁻² N for 25 iterations and the ramp cut back for minutes at 0.5 N of grip.
+    """
+
+    def __init__(self, blocks: np.ndarray, n: int):
+        self.blocks = np.asarray(blocks, dtype=np.int64)
+        self.n = int(n)
+        p = self.blocks.ravel()
+        mask = np.ones(self.n, dtype=bool)
+        mask[p] = False
+        self.p = p
+        self.a = np.flatnonzero(mask)
+
+    def split(self, K):
+        """(K_aa, K_ap, K_pa, K_pp⁻¹) with K_pp⁻¹ inverted block by block (sparse)."""
+        nb, k = self.blocks.shape
+        K = sp.csr_matrix(K)
+        Ka, Kp = K[self.a], K[self.p]
+        Kpp = Kp[:, self.p].tocoo()
+        bi, bj = Kpp.row // k, Kpp.col // k
+        if np.any(bi != bj):
+            raise ValueError("pressure unknowns couple across elements: not condensable")
+        B = np.zeros((nb, k, k))
+        np.add.at(B, (bi, Kpp.row % k, Kpp.col % k), Kpp.data)
+        inv = np.linalg.inv(B)
+        idx = np.arange(nb * k).reshape(nb, k)
+        r = np.repeat(idx, k, axis=1).ravel()
+        c = np.tile(idx, (1, k)).ravel()
+        Kpp_inv = sp.csr_matrix((inv.ravel(), (r, c)), shape=(nb * k, nb * k))
+        return Ka[:, self.a], Ka[:, self.p], Kp[:, self.a], Kpp_inv
+
+
+def make_linear_solver(backend: str = "auto", pressure_blocks: np.ndarray | None = None):
     """A ``linear_solver(K, b)`` for ``fe_core.nonlinear`` on ``fe_core.solvers.factorize``.
 
     PARDISO (complex LDLᵀ when the tangent is symmetric, i.e. no slipping node; LU otherwise)
-    with up to three steps of iterative refinement (the mixed u–p tangent is indefinite and
-    PARDISO perturbs tiny pivots). A non-finite solve or one with a backward error above 1e-9
-    is reported as ``LinAlgError`` so the load step is cut back.
+    with up to three steps of iterative refinement on the full system. ``pressure_blocks``
+    (element-local pressure unknowns, ``_PressureCondensation``) are condensed out before the
+    factorisation. A non-finite solve or one with a backward error above 1e-9 is reported as
+    ``LinAlgError`` so the load step is cut back.
     """
     name = resolve_backend(backend)
     memo = {"fact": None, "n_factor": 0}
 
-    def solve(K, b):
-        K = sp.csr_matrix(K)
-        sym = is_symmetric(K, 1e-10)
+    def factor(A):
+        sym = is_symmetric(A, 1e-10)
         try:
-            f = factorize(K, name, symmetric=sym if name == "pardiso" else None,
+            f = factorize(A, name, symmetric=sym if name == "pardiso" else None,
                           previous=memo["fact"])
         except Exception as exc:  # PardisoError, RuntimeError (singular SuperLU)
             memo["fact"] = None
             raise np.linalg.LinAlgError(f"factorisation failed: {exc}") from exc
         memo["fact"] = f
         memo["n_factor"] += 1
+        return f
+
+    def solve(K, b):
+        K = sp.csr_matrix(K)
+        if pressure_blocks is not None and len(pressure_blocks):
+            cond = _PressureCondensation(pressure_blocks, K.shape[0])
+            Kaa, Kap, Kpa, Kpp_inv = cond.split(K)
+            Kc = (Kaa - Kap @ Kpp_inv @ Kpa).tocsr()
+            Kc.sum_duplicates()
+            fa = factor(Kc)
+
+            class _F:  # the condensed factorisation as a solve of the full system
+                @staticmethod
+                def solve(rhs):
+                    rhs = np.asarray(rhs, dtype=float)
+                    ra, rp = rhs[cond.a], rhs[cond.p]
+                    xa = np.real(fa.solve(ra - Kap @ (Kpp_inv @ rp)))
+                    out = np.empty_like(rhs)
+                    out[cond.a] = xa
+                    out[cond.p] = Kpp_inv @ (rp - Kpa @ xa)
+                    return out
+            f = _F
+        else:
+            f = factor(K)
         x = np.real(f.solve(b))
         # backward error ‖r‖ / (‖K‖‖x‖ + ‖b‖): before contact the finger hangs on the 0.01
         # N·m/rad joint springs, so a tiny moment gives a large rigid rotation x and the
@@ -492,6 +563,7 @@ class PreloadSetup:
     soft_group_index: list[int]        # indices of the soft groups in ``groups``
     palm_links: dict
     build_time_s: float = 0.0
+    pressure_blocks: np.ndarray | None = None  # (n_el, n_p) q indices of element pressures
 
 
 def _reduction(mesh, vbasis, n_fe: int, n_p: int, joints: JointParams):
@@ -566,8 +638,9 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
         law = static_law(name, m)
         if isinstance(m, MooneyRivlin):
             g = element_group(basis, law, idx, formulation="mixed_up",
-                              name=name, pressure_dof_offset=off)
-            off += idx.size
+                              name=name, pressure_dof_offset=off,
+                              pressure_order=params.pressure_order)
+            off += g.pressure_dofs.size
             soft_idx.append(len(groups))
         elif isinstance(law, MooneyRivlin):     # HCT as neo-Hookean (ν ≤ 0.45: no locking aid)
             g = element_group(basis, law, idx, formulation="displacement", name=name)
@@ -613,7 +686,8 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
                         contact_layer=layer, params=params, basis=basis, groups=groups, T=T,
                         n_fe=n_fe, n_free=n_free, layout=layout, problem=prob,
                         node_segment=node_seg, soft_group_index=soft_idx, palm_links=links,
-                        build_time_s=time.perf_counter() - t0)
+                        build_time_s=time.perf_counter() - t0,
+                        pressure_blocks=_pressure_blocks(groups, soft_idx, n_fe, n_q, n_tot))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -660,6 +734,8 @@ class PreloadState:
                                                # contact candidates (must stay > 0)
     flexion_rad: tuple = ()             # relative flexion φ_dip, φ_pip, φ_mcp
     mean_flexion_rad: float = 0.0       # the controlled ψ = Σ r_j φ_j / Σ r_j
+    pressure_order: int = 0             # soft-tissue pressure of the solve (PreloadParams);
+                                        # 0 for files written before it was stored
 
     @property
     def max_joint_rotation_rad(self) -> float:
@@ -789,13 +865,20 @@ def joint_rotations(q: np.ndarray, layout) -> dict[str, float]:
             "dip_distal": float(np.linalg.norm(th_dip + phi["dip"] * n))}
 
 
+def element_mean_pressure(group: ElementGroup, full: np.ndarray) -> np.ndarray:
+    """(E,) element-mean pressure p (Pa) of a mixed soft-tissue group from the full vector."""
+    E = len(group.dofs)
+    p_e = group.pressure_scale[:, None] * full[group.pressure_dofs.reshape(E, -1)]
+    w = group.weights
+    return np.einsum("eq,ek,qk->e", w, p_e, group.pressure_shape) / w.sum(axis=1)
+
+
 def _make_state(setup: PreloadSetup, q: np.ndarray, s: float, cstate, history: ContactHistory,
                 stats: dict, hist: Sequence) -> PreloadState:
     prob = setup.problem
     full = prob.full(q, 0.0)
     u = full[:setup.n_fe]
-    pres = [setup.groups[i].pressure_scale * full[setup.groups[i].pressure_dofs]
-            for i in setup.soft_group_index]
+    pres = [element_mean_pressure(setup.groups[i], full) for i in setup.soft_group_index]
     pressure = np.concatenate(pres) if pres else np.zeros(0)
     cc = prob.contact
     ids = cc.node_dofs[:, 0] // 3
@@ -841,7 +924,8 @@ def _make_state(setup: PreloadSetup, q: np.ndarray, s: float, cstate, history: C
         n_cutbacks=int(stats.get("cutbacks", 0)), wall_time_s=float(stats.get("wall", 0.0)),
         history=_clean_history(hist), flexion_rad=phi,
         uncovered_min_gap_m=_uncovered_min_gap(setup, u),
-        mean_flexion_rad=float(np.dot(r, phi) / r.sum()))
+        mean_flexion_rad=float(np.dot(r, phi) / r.sum()),
+        pressure_order=int(setup.params.pressure_order))
 
 
 def _uncovered_min_gap(setup: PreloadSetup, u: np.ndarray) -> float:
@@ -885,12 +969,25 @@ class _Record:
         return self.z[:-1]
 
 
+def _pressure_blocks(groups, soft_idx, n_fe: int, n_q: int, n_tot: int) -> np.ndarray:
+    """(n_el, n_p) indices in q of each soft-tissue element's pressure unknowns (T is the
+    identity on the pressures, which are the last n_tot − n_fe entries of q)."""
+    off = n_q - (n_tot - n_fe) - n_fe
+    blocks = [groups[i].pressure_dofs.reshape(len(groups[i].dofs), -1) + off for i in soft_idx]
+    return np.concatenate(blocks) if blocks else np.zeros((0, 1), dtype=np.int64)
+
+
 class _Runner:
     """Follows the flexion-controlled path, keeping every converged state and all statistics."""
 
     def __init__(self, setup: PreloadSetup):
         self.setup = setup
-        self.solver = make_linear_solver(setup.params.backend)
+        # condense only P1disc's four pressures per element; measured on the test mesh to a
+        # mean flexion of 0.02 rad: P1disc 2.7 → 1.1 s per Newton iteration, P2–P0 2.0 → 1.7 s
+        # but 62 instead of 50 iterations (101 vs 108 s), so P2–P0 keeps the plain u–p solve
+        blocks = setup.pressure_blocks
+        self.solver = make_linear_solver(
+            setup.params.backend, blocks if blocks is not None and blocks.shape[1] > 1 else None)
         self.control = FlexionControl(setup.problem)
         self.records: list[_Record] = []
         self.history: list = []
@@ -1073,6 +1170,9 @@ def equilibrium_check(setup: PreloadSetup, state: PreloadState) -> dict:
     mesh_hash = setup.mesh.content_hash() if hasattr(setup.mesh, "content_hash") else ""
     if state.mesh_hash and mesh_hash and state.mesh_hash != mesh_hash:
         raise ValueError(f"preload state is for mesh {state.mesh_hash}, not {mesh_hash}")
+    if state.pressure_order != setup.params.pressure_order:
+        raise ValueError(f"preload state was solved with pressure order {state.pressure_order}, "
+                         f"the setup uses {setup.params.pressure_order}")
     n_q = setup.T.shape[1]
     if np.shape(state.q) != (n_q,):
         raise ValueError(f"preload state has {np.size(state.q)} unknowns, the setup {n_q}")

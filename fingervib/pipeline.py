@@ -244,15 +244,21 @@ def _fe_params(config: Config):
             ContactParams.from_covering(config.materials.covering))
 
 
+PRESSURE_ORDER = {"constant": 0, "linear": 1}   # grip.soft_tissue_pressure → PreloadParams
+
+
 def preload_inputs(config: Config) -> dict:
     """What a preload state depends on besides the mesh and the grip target: materials,
     joints, palm/arm, contact and the moment ratio — not the grip levels asked for, the
     frequency grid, the excitation or the solver (so changing those reuses the states)."""
-    return {"materials": dataclasses.asdict(config.materials),
+    from fe_core.preload import PRELOAD_CODE_VERSION
+    return {"code": PRELOAD_CODE_VERSION,
+            "materials": dataclasses.asdict(config.materials),
             "joints": dataclasses.asdict(config.joints),
             "palm_arm": dataclasses.asdict(config.palm_arm),
             "contact": dataclasses.asdict(config.contact),
-            "moment_ratio": [float(x) for x in config.grip.moment_ratio_dip_pip_mcp]}
+            "moment_ratio": [float(x) for x in config.grip.moment_ratio_dip_pip_mcp],
+            "soft_tissue_pressure": config.grip.soft_tissue_pressure}
 
 
 def _preload_path(config: Config, mesh, preset: str, grip_N: float, cache: StageCache):
@@ -278,7 +284,8 @@ def preload_setup(config: Config, mesh):
     materials, palm, joints, contact = _fe_params(config)
     params = PreloadParams(moment_ratio=tuple(config.grip.moment_ratio_dip_pip_mcp),
                            friction_coefficient=config.contact.friction_coefficient,
-                           backend=config.solver.backend)
+                           backend=config.solver.backend,
+                           pressure_order=PRESSURE_ORDER[config.grip.soft_tissue_pressure])
     return build_preload(mesh, materials, palm, joints, contact, params)
 
 

@@ -8,7 +8,8 @@ from hypothesis import given, settings, strategies as st
 from skfem import Basis, ElementTetP1, ElementTetP2, MeshTet
 
 from fe_core.hyperelastic import (ElementInversionError, assemble_internal, cauchy_stress, det3,
-                                  element_group, group_response, linear_tangent, lame,
+                                  condensed_response, element_group, equilibrium_pressure,
+                                  group_response, linear_tangent, lame,
                                   mr_energy, mr_stress, mr_tangent, n_unknowns, svk_energy,
                                   svk_stress, complex_step_tangent, vol_dU)
 from fe_core.materials import LinearElastic, MooneyRivlin
@@ -108,11 +109,13 @@ def _cube(el=ElementTetP2(), n=1):
     return Basis(m, el, intorder=2)
 
 
-@pytest.mark.parametrize("formulation, material", [
-    ("mixed_up", MAT), ("mean_dilatation", MAT), ("displacement", MAT), ("displacement", BONE)])
-def test_element_force_and_tangent_are_energy_derivatives(formulation, material):
+@pytest.mark.parametrize("formulation, material, order", [
+    ("mixed_up", MAT, 0), ("mixed_up", MAT, 1), ("mean_dilatation", MAT, 0),
+    ("displacement", MAT, 0), ("displacement", BONE, 0)])
+def test_element_force_and_tangent_are_energy_derivatives(formulation, material, order):
     b = _cube()
-    grp = element_group(b, material, formulation=formulation)
+    grp = element_group(b, material, formulation=formulation,
+                        **({"pressure_order": order} if formulation == "mixed_up" else {}))
     n = n_unknowns(b, [grp])
     rng = np.random.default_rng(5)
     u = np.zeros(n)
@@ -156,6 +159,57 @@ def test_mixed_condenses_to_mean_dilatation():
                                atol=1e-9 * np.abs(Kc).max())
 
 
+@pytest.mark.parametrize("order", [0, 1])
+def test_condensed_response_is_the_per_element_schur_complement(order):
+    """condensed_response: pressures from the local stationarity equations, then
+    K_uu − K_up K_pp⁻¹ K_pu — compared with a dense condensation of the full mixed tangent at
+    those pressures (whose pressure residual must vanish), and for P0 with mean dilatation."""
+    b = _cube(n=2)
+    grp = element_group(b, MAT, formulation="mixed_up", pressure_order=order)
+    n_u = 3 * b.N
+    u = 2e-5 * np.random.default_rng(7).standard_normal(n_u)
+    c = condensed_response(grp, u)
+    p = equilibrium_pressure(grp, u)
+    assert p.shape == (len(grp.dofs), 1 + 3 * order)
+    r = group_response(grp, np.concatenate([u, (p / grp.pressure_scale[:, None]).ravel()]))
+    scale = np.abs(r.force).max()
+    np.testing.assert_allclose(r.force[n_u:], 0.0, atol=1e-12 * scale)
+    np.testing.assert_allclose(r.force[:n_u], c.force, rtol=0, atol=1e-12 * scale)
+    K = r.tangent.toarray()
+    Kc = K[:n_u, :n_u] - K[:n_u, n_u:] @ np.linalg.solve(K[n_u:, n_u:], K[n_u:, :n_u])
+    np.testing.assert_allclose(c.tangent.toarray(), Kc, rtol=0, atol=1e-10 * np.abs(Kc).max())
+    np.testing.assert_allclose((c.tangent_iso + c.tangent_vol).toarray(), Kc, rtol=0,
+                               atol=1e-10 * np.abs(Kc).max())
+    if order == 0:
+        md = group_response(element_group(b, MAT, formulation="mean_dilatation"), u, split=True)
+        np.testing.assert_allclose(c.tangent_vol.toarray(), md.tangent_vol.toarray(), rtol=0,
+                                   atol=1e-10 * np.abs(Kc).max())
+
+
+def test_p1disc_constrains_the_linear_part_of_the_dilatation():
+    """u = ε x²/2 e_x gives J = 1 + ε x exactly (linear inside every element). With the bulk
+    energy U = (J − 1)²/D1 = K/2 (J − 1)² the condensed mixed energy is K/2 ∫ (Π_h(J − 1))²
+    with Π_h the L² projection on the pressure space: P2–P0 sees only the element means,
+    K/2 Σ_e V_e (ε x̄_e)²; P2–P1disc the whole linear field, K/2 ∫ (ε x)² (analytic; the
+    isochoric part is made negligible by C10 = 10⁻³ Pa)."""
+    b = _cube(n=1)
+    mat = MooneyRivlin(C10_Pa=1e-3, C01_Pa=0.0, C11_Pa=0.0, D1_per_Pa=1e-9, D2_per_Pa=0.0,
+                       density_kg_m3=1000.0)
+    eps = 0.5                      # 1/m: J − 1 up to 10⁻³ over the 2 mm cube
+    u = np.zeros(3 * b.N)
+    u[0::3] = 0.5 * eps * b.doflocs[0] ** 2
+    w = np.asarray(b.dx)                                   # (E, Q) weights × det
+    xq = np.asarray(b.mapping.F(b.X))[0]                   # (E, Q) quadrature-point x
+    mean = (w * eps * xq).sum(axis=1) / w.sum(axis=1)
+    K = 2.0 / mat.D1_per_Pa
+    e0 = 0.5 * K * np.sum(w.sum(axis=1) * mean ** 2)
+    e1 = 0.5 * K * np.sum(w * (eps * xq) ** 2)
+    for order, ref in ((0, e0), (1, e1)):
+        grp = element_group(b, mat, formulation="mixed_up", pressure_order=order)
+        assert condensed_response(grp, u).energy == pytest.approx(ref, rel=1e-6)
+    assert e1 > 1.05 * e0      # the intra-element variation P0 leaves free costs energy
+
+
 def test_inversion_is_detected():
     b = _cube()
     grp = element_group(b, MAT)
@@ -167,7 +221,7 @@ def test_inversion_is_detected():
 
 # ------------------------------------------------------------------------------- locking
 
-def _cantilever_tip(el, formulation, ratio, nx=10, ny=2):
+def _cantilever_tip(el, formulation, ratio, nx=10, ny=2, pressure_order=0):
     """Tip deflection / incompressible Timoshenko value of a 100 × 10 × 10 mm cantilever
     (K/μ = ratio) under a small transverse tip load, from the tangent at u = 0."""
     mu, L, H = 3400.0, 0.1, 0.01
@@ -175,7 +229,9 @@ def _cantilever_tip(el, formulation, ratio, nx=10, ny=2):
     m = MeshTet.init_tensor(np.linspace(0, L, nx + 1), np.linspace(0, H, ny + 1),
                             np.linspace(0, H, ny + 1))
     b = Basis(m, el, intorder=2)
-    grp = element_group(b, mat, formulation=formulation)
+    grp = element_group(b, mat, formulation=formulation,
+                        **({"pressure_order": pressure_order} if formulation == "mixed_up"
+                           else {}))
     n = n_unknowns(b, [grp])
     _, _, K = assemble_internal([grp], np.zeros(n))
     x = b.doflocs
@@ -197,6 +253,8 @@ def test_locking_p1_locks_p2_element_pressure_does_not():
     md = _cantilever_tip(ElementTetP2(), "mean_dilatation", 1e5)
     mix = _cantilever_tip(ElementTetP2(), "mixed_up", 1e5)
     md7 = _cantilever_tip(ElementTetP2(), "mean_dilatation", 1e7)
+    p1d = _cantilever_tip(ElementTetP2(), "mixed_up", 1e5, pressure_order=1)
+    p1d7 = _cantilever_tip(ElementTetP2(), "mixed_up", 1e7, pressure_order=1)
     print(f"tip / incompressible Timoshenko: P1 {p1:.4f}, P2 {p2:.4f}, P2+P0 {md:.4f} "
           f"(mixed {mix:.4f}; K/μ = 1e7: {md7:.4f})")
     assert p1 < 0.05                       # P1 locks: 1.6 % of the deflection
@@ -204,3 +262,8 @@ def test_locking_p1_locks_p2_element_pressure_does_not():
     assert mix == pytest.approx(md, rel=1e-5)  # same discretisation (solve round-off)
     assert md7 == pytest.approx(md, rel=2e-3)  # insensitive to K/μ: no locking
     assert p2 < md - 0.05                  # plain P2 is visibly too stiff
+    # P2–P1disc (the preload's default): as stiff as plain P2 on this coarse mesh but
+    # independent of K/μ, i.e. not locking (0.94 at twice the resolution, module docstring)
+    print(f"P2–P1disc {p1d:.4f} (K/μ = 1e7: {p1d7:.4f})")
+    assert 0.8 < p1d < md
+    assert p1d7 == pytest.approx(p1d, rel=2e-3)

@@ -1,6 +1,8 @@
 """Linearisation about a static grip (fe_core.linearise) on a coarser-than-coarse mesh."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import scipy.sparse as sp
@@ -36,11 +38,14 @@ def _rel(A, B):
     return sp.linalg.norm(A - B) / sp.linalg.norm(B)
 
 
-def test_zero_preload_equals_linear_model(mesh, materials, setup):
+@pytest.mark.parametrize("pressure_order, volumetric", [(0, "mean"), (1, "p1disc")])
+def test_zero_preload_equals_linear_model(mesh, materials, setup, pressure_order, volumetric):
     """At zero preload with the mesh's contact set tied in both, every operator equals
-    fe_core.model's (P2, locking-free 'mean' volumetric term)."""
-    lin = linearise(zero_state(setup), mesh, materials, contact_nodes="tied")
-    ref = build_linear_model(mesh, materials, order=2, volumetric="mean")
+    fe_core.model's of the same discretisation (P2 with the element pressure condensed:
+    constant → 'mean', linear discontinuous → 'p1disc')."""
+    state = dataclasses.replace(zero_state(setup), pressure_order=pressure_order)
+    lin = linearise(state, mesh, materials, contact_nodes="tied")
+    ref = build_linear_model(mesh, materials, order=2, volumetric=volumetric)
     assert lin.n_dof == ref.n_dof and lin.output_names == ref.output_names
     assert _rel(lin.K0, ref.K0) <= 1e-8
     assert _rel(lin.M, ref.M) <= 1e-8

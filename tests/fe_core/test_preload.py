@@ -17,7 +17,7 @@ from fe_core.preload import (GRIP_RANGE_N, GripNotReachedError, GripPreloadError
                              PreloadParams, PreloadState, build_preload, check_grip_target,
                              covering_penalty, covering_stiffness_ratio,
                              element_min_principal_log_strain, equilibrium_check,
-                             preload_to_grip, zero_state)
+                             make_linear_solver, preload_to_grip, zero_state)
 from fingervib.config import load_config
 
 # h 6 mm, nail 4 mm, 4 divisions round the thinnest bone: 1085 nodes, 4384 tets (P2 ~21k DOF)
@@ -142,6 +142,36 @@ def test_limit_point_detector_sees_a_grip_maximum_and_a_stall():
     assert hits[:-1] == [False] * 6 and hits[-1] and "stalls" in run.limit
     with pytest.raises(ValueError, match="grip_peak_drop"):
         PreloadParams(grip_peak_drop=0.0)
+
+
+@pytest.mark.parametrize("n_p", [1, 4])
+def test_pressure_condensing_solver_equals_the_full_solve(n_p):
+    """make_linear_solver with element pressure blocks (condensed before factorising) returns
+    the solution of the full saddle-point system (dense reference), bordered row included."""
+    import scipy.sparse as sp
+    rng = np.random.default_rng(3)
+    n_u, n_el = 40, 6
+    A = rng.standard_normal((n_u, n_u))
+    Kuu = A @ A.T + n_u * np.eye(n_u)
+    blocks = n_u + np.arange(n_el * n_p).reshape(n_el, n_p)
+    n = n_u + n_el * n_p + 1                     # + one border row/column (the moment scale)
+    K = np.zeros((n, n))
+    K[:n_u, :n_u] = Kuu
+    for e in range(n_el):                        # each element's pressures see 8 u's
+        us = rng.choice(n_u, 8, replace=False)
+        G = rng.standard_normal((n_p, 8))
+        B = rng.standard_normal((n_p, n_p))
+        K[np.ix_(blocks[e], us)] = G
+        K[np.ix_(us, blocks[e])] = G.T
+        K[np.ix_(blocks[e], blocks[e])] = -(B @ B.T + n_p * np.eye(n_p))
+    border = np.zeros(n)
+    border[:3] = rng.standard_normal(3)
+    K[-1, :] = K[:, -1] = border
+    K[-1, -1] = 0.0
+    b = rng.standard_normal(n)
+    x_ref = np.linalg.solve(K, b)
+    x = make_linear_solver("auto", blocks)(sp.csr_matrix(K), b)
+    np.testing.assert_allclose(x, x_ref, rtol=1e-10, atol=1e-12 * np.abs(x_ref).max())
 
 
 def test_zero_state_is_unloaded(setup):
