@@ -39,6 +39,8 @@ def main(argv=None) -> int:
                     help="accepted targets (N); the paper's [10, 60] by default, wider to map "
                          "the trends below 10 N")
     ap.add_argument("--n-freq", type=int, default=60)
+    ap.add_argument("--soft-tissue-pressure", default="constant", choices=["constant", "linear"],
+                    help="element pressure of the soft tissue (config grip.soft_tissue_pressure)")
     ap.add_argument("--cache", default=".cache/bench_preload")
     ap.add_argument("--out", default=".cache/bench_preload")
     args = ap.parse_args(argv)
@@ -50,10 +52,12 @@ def main(argv=None) -> int:
     mesh = cached_mesh(cfg.geometry, MESH_PRESETS[args.preset], args.cache)
     from fe_core.preload import PreloadParams
     setup = build_preload(mesh, mats, params=PreloadParams(
-        moment_ratio=tuple(cfg.grip.moment_ratio_dip_pip_mcp)))
+        moment_ratio=tuple(cfg.grip.moment_ratio_dip_pip_mcp),
+        pressure_order={"constant": 0, "linear": 1}[args.soft_tissue_pressure]))
     print(f"preset {args.preset}: {mesh.n_nodes} nodes, {mesh.n_tets} tets, "
           f"{setup.T.shape[1]} unknowns, {len(setup.problem.contact.X)} contact candidates, "
-          f"backend {resolve_backend(setup.params.backend)}, load {os.getloadavg()[0]:.2f}")
+          f"backend {resolve_backend(setup.params.backend)}, soft-tissue pressure "
+          f"{args.soft_tissue_pressure}, load {os.getloadavg()[0]:.2f}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []

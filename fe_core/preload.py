@@ -111,7 +111,8 @@ __all__ = ["PreloadParams", "PreloadSetup", "PreloadState", "GripPreloadError",
            "GripNotReachedError", "build_preload", "solve_flexion", "preload_to_grip",
            "preload_to_grips", "FlexionControl", "equilibrium_check",
            "element_min_principal_log_strain", "element_jacobian_range",
-           "zero_state", "long_term_material", "static_law", "covering_stiffness_ratio",
+           "zero_state", "long_term_material", "stiffness_modes", "static_law",
+           "covering_stiffness_ratio",
            "GRIP_RANGE_N", "SOFT_GROUPS", "check_grip_target", "make_linear_solver"]
 
 log = logging.getLogger(__name__)
@@ -1156,6 +1157,67 @@ def preload_to_grips(setup: PreloadSetup, grips_N: Sequence[float],
         if on_level is not None:
             on_level(target, out[target])
     return [out[t] for t in targets]
+
+
+def stiffness_modes(setup: PreloadSetup, state: PreloadState, k: int = 4,
+                    shift: float = -1.0) -> list[dict]:
+    """The k eigenpairs of the load-controlled tangent at ``state`` nearest ``shift``
+    (symmetric part, element pressures condensed), with where each mode lives.
+
+    A diagnostic of limit points and spurious modes: at a limit load in the moment scale one
+    eigenvalue crosses zero; a *global* mode there (joint rotations, segments sliding) is
+    the structure's, a *localised* one (a few nodes) the discretisation's. Eigenvalues are in
+    the unknowns' mixed units (N/m for displacements, N·m/rad for joint angles). Each entry:
+    ``eigenvalue``, ``participation`` (Σ|u_i|²)²/(n Σ|u_i|⁴) of the nodal displacement
+    magnitudes (1: every node alike, ~1/n: one node), ``top_node``, ``top_node_groups`` (the
+    material groups of the elements around it), ``top_node_in_contact`` (a contact candidate
+    with t_N > 0), ``joint_fraction`` (share of the mode's norm on the joint coordinates).
+    Measured on the shipped coarse 15 N P2–P0 state: eigenvalue −1.36, participation 5e-4,
+    at a soft_middle contact node whose elements have det F 0.07 … 2.1.
+    """
+    import scipy.sparse.linalg as spla
+    chk = equilibrium_check(setup, state)          # same mesh, formulation, unknowns
+    prob = setup.problem
+    saved = prob.get_history()
+    try:
+        prob.set_history(ContactHistory(np.array(state.contact_multipliers_N, dtype=float),
+                                        np.array(state.contact_stick_points_m, dtype=float)))
+        ctl = FlexionControl(prob)
+        ctl.psi_path = (state.mean_flexion_rad, state.mean_flexion_rad)
+        z = np.concatenate([np.asarray(state.q, float), [state.moment_scale_Nm]])
+        _, Kz = ctl.residual_and_tangent(z, 1.0)
+    finally:
+        prob.set_history(saved)
+    n = Kz.shape[0] - 1
+    Kq = sp.csr_matrix(Kz)[:n][:, :n]
+    cond = _PressureCondensation(setup.pressure_blocks, n)
+    Kaa, Kap, Kpa, Kpp_inv = cond.split(Kq)
+    Kc = (Kaa - Kap @ Kpp_inv @ Kpa).tocsc()
+    vals, vecs = spla.eigsh(0.5 * (Kc + Kc.T), k=k, sigma=shift, which="LM")
+    el_nodes = np.asarray(setup.basis.element_dofs).T
+    groups = np.asarray(setup.mesh.element_group)
+    cand = prob.contact.node_dofs[:, 0] // 3
+    in_contact = set(cand[np.asarray(state.contact_normal_force_N) > 0].tolist()) \
+        if len(state.contact_normal_force_N) == len(cand) else set()
+    joint = np.zeros(n, dtype=bool)
+    joint[setup.n_free:max(sl.stop for sl in setup.layout.values())] = True
+    out = []
+    for i in np.argsort(vals):
+        v = np.zeros(n)
+        v[cond.a] = vecs[:, i]
+        u = np.asarray(setup.T[:setup.n_fe] @ v)
+        un = np.linalg.norm(u.reshape(-1, 3), axis=1)
+        top = int(np.argmax(un))
+        near = np.flatnonzero((el_nodes == top).any(axis=1))
+        out.append({
+            "eigenvalue": float(vals[i]),
+            "participation": float((un ** 2).sum() ** 2 / (len(un) * (un ** 4).sum() + 1e-300)),
+            "top_node": top,
+            "top_node_groups": sorted({setup.mesh.group_names[g] for g in groups[near]}),
+            "top_node_in_contact": top in in_contact,
+            "joint_fraction": float(np.linalg.norm(v[joint]) / np.linalg.norm(v)),
+            "residual_N": chk["residual_N"]})
+    return out
 
 
 def equilibrium_check(setup: PreloadSetup, state: PreloadState) -> dict:

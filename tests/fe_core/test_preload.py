@@ -17,7 +17,8 @@ from fe_core.preload import (GRIP_RANGE_N, GripNotReachedError, GripPreloadError
                              PreloadParams, PreloadState, build_preload, check_grip_target,
                              covering_penalty, covering_stiffness_ratio,
                              element_min_principal_log_strain, equilibrium_check,
-                             make_linear_solver, preload_to_grip, zero_state)
+                             make_linear_solver, preload_to_grip, stiffness_modes,
+                             zero_state)
 from fingervib.config import load_config
 
 # h 6 mm, nail 4 mm, 4 divisions round the thinnest bone: 1085 nodes, 4384 tets (P2 ~21k DOF)
@@ -172,6 +173,17 @@ def test_pressure_condensing_solver_equals_the_full_solve(n_p):
     x_ref = np.linalg.solve(K, b)
     x = make_linear_solver("auto", blocks)(sp.csr_matrix(K), b)
     np.testing.assert_allclose(x, x_ref, rtol=1e-10, atol=1e-12 * np.abs(x_ref).max())
+
+
+def test_stiffness_modes_of_the_hanging_finger_are_global_and_positive(setup):
+    """Unloaded, the finger hangs on its 0.01 N·m/rad joint springs: the softest modes are
+    joint rotations (positive, mostly joint coordinates, spread over the whole mesh)."""
+    modes = stiffness_modes(setup, zero_state(setup), k=3)
+    assert [m["eigenvalue"] for m in modes] == sorted(m["eigenvalue"] for m in modes)
+    for m in modes:
+        assert 0.0 < m["eigenvalue"] < 0.1          # N·m/rad-scale: the joint springs
+        assert m["participation"] > 0.1             # not localised
+        assert not m["top_node_in_contact"]
 
 
 def test_zero_state_is_unloaded(setup):
