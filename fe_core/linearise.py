@@ -224,11 +224,17 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
     base = reduce_model(view, fe, palm_arm, joints, contact, T_correction=T_corr)
     T = base.meta["T"]
     n_fe = base.meta["n_fe"]
-    node_dofs = base.meta["node_dofs"]
 
     # --- contact springs at the deformed state ---------------------------------------------
-    pts = np.asarray(mesh.points, dtype=float)
-    xcur = pts + np.asarray(state.displacement_m)[node_dofs]
+    if state.contact_nodes == "p2" and contact_nodes == "active":
+        from skfem import Basis, ElementTetP2
+        from .preload import skin_p2
+        skin = skin_p2(mesh, Basis(skfem_mesh(mesh), ElementTetP2(), intorder=0))
+        pts, areas = skin.points_m, skin.areas_m2
+    else:
+        pts = np.asarray(mesh.points, dtype=float)
+        areas = jt.nodal_tributary_areas(pts, mesh.skin_facets)
+    xcur = pts + np.asarray(state.displacement_m).reshape(-1, 3)[:len(pts)]
     cand = np.asarray(state.contact_node_ids, dtype=int)
     tN_cand = np.asarray(state.contact_normal_force_N, dtype=float)
     if contact_nodes == "active":
@@ -240,12 +246,12 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
         tN = np.array([lookup.get(i, 0.0) for i in ids.tolist()])
     else:
         raise ValueError(f"contact_nodes must be 'active' or 'tied', got {contact_nodes!r}")
-    areas = jt.nodal_tributary_areas(pts, mesh.skin_facets)
     layer = contact.layer(mesh.covering_thickness_m)
     cs = preloaded_contact_springs(xcur, ids, areas, layer, tN,
                                    mesh.handle_radius_m + mesh.covering_thickness_m,
                                    contact.tangential_ratio)
-    cdofs = node_dofs[cs["node_ids"]]
+    # vector P2 DOF = 3·node + component for every node, midpoints included (preloaded_fe)
+    cdofs = 3 * np.asarray(cs["node_ids"])[:, None] + np.arange(3)
     Kc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["K"])
     Cc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["C"])
     K0 = base.K0 + T.T @ Kc @ T

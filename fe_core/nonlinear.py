@@ -72,6 +72,13 @@ class NewtonOptions:
     tangent_predictor: bool = True  # start each step from the linearised (Euler) predictor
     secant_predictor: bool = False  # start from the extrapolation of the last two accepted
                                     # states (first step: tangent predictor if enabled)
+    # Stagnation acceptance (None: off). Frictional contact with a C¹ onset and regularised
+    # stick/slip is not C²: near a switching node Newton converges to ~1e-5 of the force
+    # scale and then cycles. If the best residual seen is ≤ stagnation_rtol × scale and has
+    # not improved for stagnation_iterations iterations (or max_iter is reached), that best
+    # iterate is accepted (status 'stagnated' in the record, its residual kept).
+    stagnation_rtol: float | None = None
+    stagnation_iterations: int = 6
 
 
 @dataclass(frozen=True)
@@ -157,9 +164,19 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         rec["iterations"] = 0
         raise StepFailure(f"element inversion at the step start: {exc}", rec) from exc
     rec.setdefault("line_search", [])
+    best = (np.inf, None, -1)          # (|R|, u, iteration) for stagnation acceptance
+
+    def stagnated(it, final):
+        if opts.stagnation_rtol is None or best[1] is None:
+            return False
+        ok = best[0] <= max(opts.stagnation_rtol * ref, opts.atol)
+        return ok and (final or it - best[2] >= opts.stagnation_iterations)
+
     for it in range(opts.max_iter + 1):
         rn = float(np.linalg.norm(R))
         rec["residual_norms"].append(rn)
+        if rn < best[0]:
+            best = (rn, u, it)
         log.debug("λ %.6g it %d |R| %.3e |ΔuR| %s α %s", load_factor, it, rn,
                   "-" if e_last is None else f"{e_last:.3e}",
                   rec["line_search"][-1] if rec.get("line_search") else "-")
@@ -176,6 +193,12 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         if rn > opts.divergence_factor * ref:
             rec["iterations"] = it
             raise StepFailure(f"residual exploded to {rn:.3g} (scale {ref:.3g})", rec)
+        if stagnated(it, it == opts.max_iter):
+            rec["iterations"] = it
+            rec["stagnated_residual"] = best[0]
+            log.debug("λ %.6g: accepted the best iterate (|R| %.3e, iteration %d) after "
+                      "stagnation", load_factor, best[0], best[2])
+            return best[1], rec
         if it == opts.max_iter:
             break
         try:
@@ -314,6 +337,9 @@ def solve_load_path(problem, u0: np.ndarray, load_factor_start: float = 0.0,
                 history.append(fail.record)
                 set_h(last.problem_history)
                 cutbacks += 1
+                # the reason is what a user watching a slow ramp needs (inversion, contact
+                # set, no convergence), so it is on the progress stream, not only in history
+                log.info("cutback at load factor %.6g: %s", lf_new, fail.reason)
                 dl *= opts.cut
                 if dl < dl_min:
                     raise PreloadDivergedError(

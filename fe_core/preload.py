@@ -25,7 +25,10 @@ elimination, DIP/PIP hinges, MCP universal joint on the palm mass M)::
   proportional loading at a constant ratio; see "Load control" below).
 - f_c: skin nodes against the covered handle, an analytic cylinder of radius R_handle +
   t_covering about the z axis (``fe_core.contact``): the covering's Winkler layer with a C¹
-  onset, regularised Coulomb friction μ = 0.3 (elastic slip δ = 20 µm).
+  onset, regularised Coulomb friction μ = 0.3 (elastic slip δ = 20 µm). The contact nodes
+  are either every node of the quadratic skin (``contact_nodes='p2'``: vertices and edge
+  midpoints, each weighted by its share of the facets split in four, ``SkinP2``) or the P1
+  vertices only ('vertices', which leaves the P2 midpoints free to sag into the handle).
 
 The covering as the compliant contact surface
 ---------------------------------------------
@@ -112,7 +115,8 @@ __all__ = ["PreloadParams", "PreloadSetup", "PreloadState", "GripPreloadError",
            "preload_to_grips", "FlexionControl", "equilibrium_check",
            "element_min_principal_log_strain", "element_jacobian_range",
            "zero_state", "long_term_material", "stiffness_modes", "static_law",
-           "covering_stiffness_ratio",
+           "covering_stiffness_ratio", "SkinP2", "skin_p2",
+           "contact_node_positions",
            "GRIP_RANGE_N", "SOFT_GROUPS", "check_grip_target", "make_linear_solver"]
 
 log = logging.getLogger(__name__)
@@ -141,8 +145,13 @@ def _default_newton() -> NewtonOptions:
     # PARDISO's perturbed pivots on the indefinite u–p tangent make the last ones linear);
     # growing only below 6 kept the increment at its first value for hundreds of steps.
     # increments are set per path by _Runner (in rad of mean flexion), these are fallbacks
+    # Stagnation: past ~10 N with contact on every P2 skin node, Newton reaches ~1e-5 of the
+    # force scale and then cycles between neighbouring stick/slip/onset states for 25
+    # iterations (measured on the coarse finger at 12.5 N: |R| 1e-3…1e-2 N for a 1e-4 N
+    # tolerance, cutback after cutback, 0.002 rad per minute); 1e-5 of the scale (~1 mN) is
+    # accepted then — still 500× tighter than ABAQUS's default 0.5 % residual criterion.
     return NewtonOptions(rtol=1e-6, atol=2e-5, energy_rtol=1e-9, initial_step=0.05,
-                         max_step=0.2, max_iter=25,
+                         max_step=0.2, max_iter=25, stagnation_rtol=1e-5,
                          min_step=1e-4, tangent_predictor=True, secant_predictor=True,
                          easy_iterations=10)
 
@@ -184,6 +193,8 @@ class PreloadParams:
     grip_rtol            root-search tolerance on the grip force (0.5 %)
     pressure_order       soft-tissue pressure per element: 0 constant (P2–P0, default), 1
                          linear discontinuous (P2–P1disc); ``fe_core.hyperelastic``
+    contact_nodes        skin nodes the contact acts on: 'vertices' (the P1 nodes) or 'p2'
+                         (every node of the quadratic skin facets, ``SkinP2``)
     backend              linear solver for Newton (``fe_core.solvers.factorize``)
     """
     moment_ratio: tuple[float, float, float] = (0.3, 1.0, 3.0)  # fingervib/default.toml
@@ -205,6 +216,7 @@ class PreloadParams:
     grip_rtol: float = 0.005
     max_root_iterations: int = 15
     pressure_order: int = 0
+    contact_nodes: str = "vertices"
     newton: NewtonOptions = field(default_factory=_default_newton)
     backend: str = "auto"
 
@@ -295,6 +307,67 @@ def static_law(name: str, m):
                             D2_per_Pa=float("inf"), density_kg_m3=m.density_kg_m3,
                             prony=None, rayleigh=m.rayleigh)
     return m
+
+
+@dataclass(frozen=True)
+class SkinP2:
+    """The skin as the P2 field sees it: every node of the quadratic facets.
+
+    points_m (N_P2, 3): reference position of every P2 node (vertices first, in the mesh's
+    numbering, then edge midpoints in the scalar P2 basis' numbering, = DOF // 3); facets
+    (4 F, 3): each skin triangle split into four at its edge midpoints; areas_m2 (N_P2,): each
+    node's share of the sub-triangles around it (a vertex A/12 of each facet, a midpoint A/4 of
+    each of its two facets: together A).
+
+    Why contact acts on all of them (``PreloadParams.contact_nodes = 'p2'``): with contact on
+    the vertices only, the P2 midpoints of the skin are free to sag into the handle and each
+    vertex force loads its quadratic elements like a point load. Measured on the coarse finger
+    at 15 N: 56 of the 92 soft elements whose det F falls below 0.3 inside touch an active
+    contact vertex (13 % of soft elements touch one).
+    """
+    points_m: np.ndarray
+    facets: np.ndarray
+    areas_m2: np.ndarray
+
+
+def skin_p2(mesh, basis) -> SkinP2:
+    """``SkinP2`` of a finger mesh and its scalar P2 skfem basis."""
+    pts1 = np.asarray(mesh.points, dtype=float)
+    sm = basis.mesh
+    if basis.N != sm.p.shape[1] + sm.edges.shape[1] or not np.array_equal(
+            np.asarray(basis.nodal_dofs[0]), np.arange(sm.p.shape[1])):
+        raise RuntimeError("unexpected P2 numbering: vertices first, then one DOF per edge")
+    edges = np.sort(np.asarray(sm.edges), axis=0)
+    edge_dof = np.asarray(basis.edge_dofs[0])
+    lookup = {(int(a), int(b)): int(d) for a, b, d in zip(edges[0], edges[1], edge_dof)}
+    pts = np.empty((basis.N, 3))
+    pts[:len(pts1)] = pts1
+    pts[edge_dof] = 0.5 * (pts1[edges[0]] + pts1[edges[1]])
+    f = np.asarray(mesh.skin_facets, dtype=np.int64)[:, :3]
+
+    def mid(a, b):
+        lo, hi = np.minimum(a, b), np.maximum(a, b)
+        return np.array([lookup[(int(x), int(y))] for x, y in zip(lo, hi)], dtype=np.int64)
+
+    a, b, c = f[:, 0], f[:, 1], f[:, 2]
+    ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+    sub = np.concatenate([np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1),
+                          np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)])
+    return SkinP2(points_m=pts, facets=sub, areas_m2=jt.nodal_tributary_areas(pts, sub))
+
+
+def contact_node_positions(mesh, state) -> tuple[np.ndarray, np.ndarray]:
+    """(current positions (k, 3) m, segment index (k,)) of a state's contact candidates, for
+    either contact-node set (P2 midpoints included when ``state.contact_nodes == 'p2'``)."""
+    from skfem import Basis, ElementTetP2
+    basis = Basis(skfem_mesh(mesh), ElementTetP2(), intorder=0)
+    ids = np.asarray(state.contact_node_ids, dtype=int)
+    pts = skin_p2(mesh, basis).points_m
+    u = np.asarray(state.displacement_m, dtype=float).reshape(-1, 3)
+    seg = np.zeros(basis.N, dtype=int)
+    eldofs = np.asarray(basis.element_dofs).T
+    seg[eldofs.ravel()] = np.repeat(np.asarray(mesh.element_segment), eldofs.shape[1])
+    return pts[ids] + u[ids], seg[ids]
 
 
 def covering_penalty(layer: jt.CoveringLayer) -> tuple[float, float]:
@@ -659,12 +732,19 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
     eps_p, ratio = covering_penalty(layer)
     if contact.tangential_ratio is not None:
         ratio = contact.tangential_ratio
-    pts = np.asarray(mesh.points, dtype=float)
+    if params.contact_nodes == "p2":
+        skin = skin_p2(mesh, basis)
+        pts, facets, all_areas = skin.points_m, skin.facets, skin.areas_m2
+    elif params.contact_nodes == "vertices":
+        pts, facets = np.asarray(mesh.points, dtype=float), np.asarray(mesh.skin_facets)
+        all_areas = jt.nodal_tributary_areas(pts, facets)
+    else:
+        raise ValueError(f"contact_nodes = {params.contact_nodes!r}: 'vertices' or 'p2'")
     cand = np.union1d(mesh.node_sets["contact"],
-                      contact_candidates(pts, mesh.skin_facets,
+                      contact_candidates(pts, facets,
                                          mesh.handle_radius_m + mesh.covering_thickness_m,
                                          params.candidate_gap_m, params.candidate_min_cos))
-    areas = jt.nodal_tributary_areas(pts, mesh.skin_facets)[cand]
+    areas = all_areas[cand]
     cparams = ContactParams(radius_m=mesh.handle_radius_m + mesh.covering_thickness_m,
                             normal_penalty_Pa_per_m=params.penalty_factor * eps_p,
                             friction_coefficient=params.friction_coefficient,
@@ -681,8 +761,9 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
         mvec[layout[f"{j}_flex"].start] = r
     prob = GripProblem(groups=groups, T=T, contact=cc, K_lump=K_lump, moment_vector=mvec,
                        rotations=rot if params.finite_rotations else None)
-    node_seg = np.zeros(mesh.n_nodes, dtype=int)
-    node_seg[np.asarray(mesh.tets).ravel()] = np.repeat(np.asarray(mesh.element_segment), 4)
+    node_seg = np.zeros(basis.N, dtype=int)    # every P2 node (vertices first)
+    eldofs = np.asarray(basis.element_dofs).T
+    node_seg[eldofs.ravel()] = np.repeat(np.asarray(mesh.element_segment), eldofs.shape[1])
     return PreloadSetup(mesh=mesh, materials=dict(materials), palm_arm=palm_arm, joints=joints,
                         contact_layer=layer, params=params, basis=basis, groups=groups, T=T,
                         n_fe=n_fe, n_free=n_free, layout=layout, problem=prob,
@@ -737,6 +818,7 @@ class PreloadState:
     mean_flexion_rad: float = 0.0       # the controlled ψ = Σ r_j φ_j / Σ r_j
     pressure_order: int = 0             # soft-tissue pressure of the solve (PreloadParams);
                                         # 0 for files written before it was stored
+    contact_nodes: str = "vertices"     # PreloadParams.contact_nodes of the solve
 
     @property
     def max_joint_rotation_rad(self) -> float:
@@ -926,19 +1008,24 @@ def _make_state(setup: PreloadSetup, q: np.ndarray, s: float, cstate, history: C
         history=_clean_history(hist), flexion_rad=phi,
         uncovered_min_gap_m=_uncovered_min_gap(setup, u),
         mean_flexion_rad=float(np.dot(r, phi) / r.sum()),
-        pressure_order=int(setup.params.pressure_order))
+        pressure_order=int(setup.params.pressure_order),
+        contact_nodes=str(setup.params.contact_nodes))
 
 
 def _uncovered_min_gap(setup: PreloadSetup, u: np.ndarray) -> float:
     """Smallest gap (m) to the covered handle of the skin nodes that are *not* contact
     candidates: they are not checked for contact, so a grip that brings one of them to the
     surface (g ≤ 0) is invalid (``preload_to_grips`` refuses it)."""
-    mesh = setup.mesh
-    skin = np.unique(np.asarray(mesh.skin_facets)[:, :3])
+    if setup.params.contact_nodes == "p2":
+        sk = skin_p2(setup.mesh, setup.basis)
+        pts, skin = sk.points_m, np.unique(sk.facets)
+    else:   # the vertex-contact model's own check (its midpoints are not contact points)
+        pts = np.asarray(setup.mesh.points, dtype=float)
+        skin = np.unique(np.asarray(setup.mesh.skin_facets)[:, :3])
     other = np.setdiff1d(skin, setup.problem.contact.node_dofs[:, 0] // 3)
     if other.size == 0:
         return float("inf")
-    x = np.asarray(mesh.points, dtype=float)[other] + u.reshape(-1, 3)[other]
+    x = pts[other] + u.reshape(-1, 3)[other]
     R = setup.problem.contact.params.radius_m
     return float((np.linalg.norm(x[:, :2], axis=1) - R).min())
 
@@ -1232,6 +1319,9 @@ def equilibrium_check(setup: PreloadSetup, state: PreloadState) -> dict:
     mesh_hash = setup.mesh.content_hash() if hasattr(setup.mesh, "content_hash") else ""
     if state.mesh_hash and mesh_hash and state.mesh_hash != mesh_hash:
         raise ValueError(f"preload state is for mesh {state.mesh_hash}, not {mesh_hash}")
+    if state.contact_nodes != setup.params.contact_nodes:
+        raise ValueError(f"preload state has contact on {state.contact_nodes!r} nodes, the "
+                         f"setup on {setup.params.contact_nodes!r}")
     if state.pressure_order != setup.params.pressure_order:
         raise ValueError(f"preload state was solved with pressure order {state.pressure_order}, "
                          f"the setup uses {setup.params.pressure_order}")

@@ -112,6 +112,9 @@ class SolverConfig:
 @dataclass(frozen=True)
 class ContactConfig:
     friction_coefficient: float = 0.3
+    # skin nodes the preload's contact acts on: "p2" every node of the quadratic skin facets,
+    # "vertices" the P1 vertices only (fe_core.preload.SkinP2)
+    nodes: Literal["vertices", "p2"] = "vertices"
 
 
 @dataclass(frozen=True)

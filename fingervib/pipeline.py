@@ -285,7 +285,8 @@ def preload_setup(config: Config, mesh):
     params = PreloadParams(moment_ratio=tuple(config.grip.moment_ratio_dip_pip_mcp),
                            friction_coefficient=config.contact.friction_coefficient,
                            backend=config.solver.backend,
-                           pressure_order=PRESSURE_ORDER[config.grip.soft_tissue_pressure])
+                           pressure_order=PRESSURE_ORDER[config.grip.soft_tissue_pressure],
+                           contact_nodes=config.contact.nodes)
     return build_preload(mesh, materials, palm, joints, contact, params)
 
 
@@ -700,7 +701,8 @@ def write_preload_outputs(out: Path, mesh, state, grip_N: float, config: Config 
     u = np.asarray(state.displacement_m).reshape(-1, 3)[:n]  # P2 vertex DOFs = mesh nodes
     p = np.zeros(n)
     ids = np.asarray(state.contact_node_ids, int)
-    p[ids] = state.contact_pressure_Pa
+    vert = ids < n     # the VTU carries the mesh's vertices; P2 midpoints are in the PNG
+    p[ids[vert]] = np.asarray(state.contact_pressure_Pa)[vert]
     m = to_meshio(mesh)
     m.point_data["displacement_m"] = u
     m.point_data["contact_pressure_Pa"] = p
@@ -715,14 +717,13 @@ def write_preload_outputs(out: Path, mesh, state, grip_N: float, config: Config 
         f"max compressive log strain, central cross-section, {grip_label(grip_N)} N grip "
         f"(soft-tissue max {state.max_compressive_log_strain:.2f})", handle_radius_m=radius)
 
-    seg_of_node = np.zeros(n, int)
-    seg_of_node[mesh.tets.ravel()] = np.repeat(mesh.element_segment, 4)
-    x = mesh.points[ids] + u[ids]
+    from fe_core.preload import contact_node_positions
+    x, seg_ids = contact_node_positions(mesh, state)
     theta = np.degrees(np.arctan2(x[:, 1], x[:, 0]))
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     vmax = max(float(np.max(state.contact_pressure_Pa, initial=0.0)), 1.0)
     for ax, (si, s) in zip(axes, enumerate(SEGMENTS[::-1])):  # proximal, middle, distal as Fig. 4
-        k = seg_of_node[ids] == SEGMENTS.index(s)
+        k = seg_ids == SEGMENTS.index(s)
         sc = ax.scatter(theta[k], 1e3 * x[k, 2], c=state.contact_pressure_Pa[k], s=18,
                         cmap="viridis", vmin=0, vmax=vmax)
         ax.set_title(f"{s}: max {np.max(state.contact_pressure_Pa[k], initial=0) / 1e3:.1f} kPa")

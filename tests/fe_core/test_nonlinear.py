@@ -156,6 +156,39 @@ def test_generic_problem_limit_point():
     assert lf_limit - 0.01 < last <= lf_limit
 
 
+class _RoughSpring:
+    """k d + a sgn(d), d = u − λ, with the jump left out of the tangent: Newton maps d to
+    −(a/k) sgn(d) and then cycles at |R| = 2a, as it does near switching contact nodes."""
+    k, a = 1.0, 1e-7
+
+    def residual(self, u, lf):
+        d = u[0] - lf
+        return np.array([self.k * d + self.a * np.sign(d)])
+
+    def tangent(self, u, lf):
+        return sp.csr_matrix([[self.k]])
+
+    def force_scale(self, u, lf):
+        return 1.0
+
+
+def test_stagnation_accepts_the_best_iterate_only_below_its_tolerance():
+    from fe_core.nonlinear import StepFailure
+    prob = _RoughSpring()
+    strict = NewtonOptions(rtol=1e-12, atol=1e-14, max_iter=15)
+    with pytest.raises(StepFailure, match="no convergence"):
+        newton_solve(prob, np.zeros(1), 1.0, strict)
+    loose = NewtonOptions(rtol=1e-12, atol=1e-14, max_iter=15, stagnation_rtol=1e-6,
+                          stagnation_iterations=4)
+    u, rec = newton_solve(prob, np.zeros(1), 1.0, loose)
+    rn = abs(prob.residual(u, 1.0)[0])
+    assert rn == rec["stagnated_residual"] == min(rec["residual_norms"])
+    assert rn <= 1e-6 and rec["iterations"] < 15            # accepted early, at the best
+    too_tight = NewtonOptions(rtol=1e-12, atol=1e-14, max_iter=15, stagnation_rtol=1e-8)
+    with pytest.raises(StepFailure):                        # cycle at 2e-7 > 1e-8 × scale
+        newton_solve(prob, np.zeros(1), 1.0, too_tight)
+
+
 def test_constraint_map_ties_and_roundtrip():
     T, cols = constraint_map(6, fixed=[0], ties=[[2, 4]])
     assert T.shape == (6, 4) and cols == [3]

@@ -17,7 +17,7 @@ from fe_core.preload import (GRIP_RANGE_N, GripNotReachedError, GripPreloadError
                              PreloadParams, PreloadState, build_preload, check_grip_target,
                              covering_penalty, covering_stiffness_ratio,
                              element_min_principal_log_strain, equilibrium_check,
-                             make_linear_solver, preload_to_grip, stiffness_modes,
+                             make_linear_solver, preload_to_grip, skin_p2, stiffness_modes,
                              zero_state)
 from fingervib.config import load_config
 
@@ -184,6 +184,28 @@ def test_stiffness_modes_of_the_hanging_finger_are_global_and_positive(setup):
         assert 0.0 < m["eigenvalue"] < 0.1          # N·m/rad-scale: the joint springs
         assert m["participation"] > 0.1             # not localised
         assert not m["top_node_in_contact"]
+
+
+def test_p2_skin_covers_the_skin_area_with_every_quadratic_node(mesh, setup):
+    """SkinP2: four sub-triangles per skin facet on its vertices and edge midpoints; the
+    nodal areas add up to the skin's area, a vertex holds A/12 and a midpoint A/4 of each of
+    its facets, and the midpoints sit halfway along their (straight) edges."""
+    from fe_core import joints as jt
+    sk = skin_p2(mesh, setup.basis)
+    f = np.asarray(mesh.skin_facets)[:, :3]
+    assert sk.facets.shape == (4 * len(f), 3)
+    area_vertex = jt.nodal_tributary_areas(np.asarray(mesh.points), f)
+    assert sk.areas_m2.sum() == pytest.approx(area_vertex.sum(), rel=1e-12)
+    nv = mesh.points.shape[0]
+    np.testing.assert_allclose(sk.points_m[:nv], mesh.points, rtol=0, atol=0)
+    np.testing.assert_allclose(sk.areas_m2[:nv], area_vertex / 4, rtol=1e-12)
+    mids = np.unique(sk.facets[sk.facets >= nv])
+    assert mids.size > nv // 4
+    # each midpoint lies on the segment between two skin vertices of one facet, at its middle
+    pts = np.asarray(mesh.points)
+    a, b = f[:, 0], f[:, 1]
+    ab = sk.facets[:len(f), 1]          # first sub-triangle is (a, ab, ca)
+    np.testing.assert_allclose(sk.points_m[ab], 0.5 * (pts[a] + pts[b]), rtol=0, atol=1e-15)
 
 
 def test_zero_state_is_unloaded(setup):
