@@ -74,7 +74,8 @@ class NewtonOptions:
                                     # states (first step: tangent predictor if enabled)
     # Stagnation acceptance (None: off). Frictional contact with a C¹ onset and regularised
     # stick/slip is not C²: near a switching node Newton converges to ~1e-5 of the force
-    # scale and then cycles. If the best residual seen is ≤ stagnation_rtol × scale and has
+    # scale and then cycles. If the best residual seen is ≤ stagnation_rtol × the problem's
+    # force_scale (the first residual if it has none) and has
     # not improved for stagnation_iterations iterations (or max_iter is reached), that best
     # iterate is accepted (status 'stagnated' in the record, its residual kept).
     stagnation_rtol: float | None = None
@@ -169,7 +170,9 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
     def stagnated(it, final):
         if opts.stagnation_rtol is None or best[1] is None:
             return False
-        ok = best[0] <= max(opts.stagnation_rtol * ref, opts.atol)
+        # relative to the problem's force scale, not to the first residual: a predictor's
+        # residual can be 10³× the forces at a small load and would accept a wrong state
+        ok = best[0] <= max(opts.stagnation_rtol * (scale if scale > 0 else ref), opts.atol)
         return ok and (final or it - best[2] >= opts.stagnation_iterations)
 
     for it in range(opts.max_iter + 1):

@@ -145,13 +145,14 @@ def _default_newton() -> NewtonOptions:
     # PARDISO's perturbed pivots on the indefinite u–p tangent make the last ones linear);
     # growing only below 6 kept the increment at its first value for hundreds of steps.
     # increments are set per path by _Runner (in rad of mean flexion), these are fallbacks
-    # Stagnation: past ~10 N with contact on every P2 skin node, Newton reaches ~1e-5 of the
-    # force scale and then cycles between neighbouring stick/slip/onset states for 25
-    # iterations (measured on the coarse finger at 12.5 N: |R| 1e-3…1e-2 N for a 1e-4 N
-    # tolerance, cutback after cutback, 0.002 rad per minute); 1e-5 of the scale (~1 mN) is
-    # accepted then — still 500× tighter than ABAQUS's default 0.5 % residual criterion.
+    # Stagnation acceptance (NewtonOptions.stagnation_rtol) is off here. With contact on
+    # every P2 skin node Newton cycles past ~12.5 N (coarse finger: best |R| 3.5e-3 N, then
+    # 1e-3…1e-1 N against a 1e-4 N tolerance, 0.002 rad per minute) and stagnation_rtol=1e-4
+    # carried that ramp to 16.5 N; but with the default vertex contact the accepted imprecise
+    # states changed the test mesh's path, which then diverged at 1.35 N (measured). Enable
+    # it per run with PreloadParams(newton=replace(_default_newton(), stagnation_rtol=1e-4)).
     return NewtonOptions(rtol=1e-6, atol=2e-5, energy_rtol=1e-9, initial_step=0.05,
-                         max_step=0.2, max_iter=25, stagnation_rtol=1e-5,
+                         max_step=0.2, max_iter=25,
                          min_step=1e-4, tangent_predictor=True, secant_predictor=True,
                          easy_iterations=10)
 
@@ -193,8 +194,8 @@ class PreloadParams:
     grip_rtol            root-search tolerance on the grip force (0.5 %)
     pressure_order       soft-tissue pressure per element: 0 constant (P2–P0, default), 1
                          linear discontinuous (P2–P1disc); ``fe_core.hyperelastic``
-    contact_nodes        skin nodes the contact acts on: 'vertices' (the P1 nodes) or 'p2'
-                         (every node of the quadratic skin facets, ``SkinP2``)
+    contact_nodes        skin nodes the contact acts on: 'vertices' (the P1 nodes only,
+                         default) or 'p2' (every node of the quadratic skin facets, ``SkinP2``)
     backend              linear solver for Newton (``fe_core.solvers.factorize``)
     """
     moment_ratio: tuple[float, float, float] = (0.3, 1.0, 3.0)  # fingervib/default.toml

@@ -11,7 +11,7 @@ from fe_core.harmonic import solve_harmonic, transmissibility
 from fe_core.linearise import linearise
 from fe_core.mesh import MeshSpec, cached_mesh
 from fe_core.model import build_linear_model
-from fe_core.preload import build_preload, solve_flexion, zero_state
+from fe_core.preload import PreloadParams, build_preload, solve_flexion, zero_state
 from fe_core.solvers import is_symmetric
 from fingervib.config import load_config
 
@@ -74,8 +74,12 @@ def _negative_eigenvalues(A) -> int:
 
 
 @pytest.fixture(scope="module")
-def grip_model(mesh, materials, setup):
-    st = solve_flexion(setup, MEAN_FLEXION_RAD)
+def grip_model(mesh, materials):
+    # contact on every P2 skin node (PreloadParams.contact_nodes='p2'): its midpoints enter
+    # the linearisation as springs too; the vertex-contact default is linearised by
+    # tests/fingervib/test_system_preloaded.py on the shipped coarse 15 N state
+    setup_p2 = build_preload(mesh, materials, params=PreloadParams(contact_nodes="p2"))
+    st = solve_flexion(setup_p2, MEAN_FLEXION_RAD)
     return st, linearise(st, mesh, materials)
 
 
@@ -93,6 +97,8 @@ def test_preloaded_model_symmetric_stable_and_stiffer(grip_model, mesh, material
     assert _negative_eigenvalues(lin.C + 1e-9 * sp.identity(lin.n_dof)) == 0
     # the handle enters through the active contact springs and K_L only
     assert lin.meta["preload"]["n_in_contact"] == st.n_in_contact
+    active = np.asarray(st.contact_node_ids)[np.asarray(st.contact_normal_force_N) > 0]
+    assert np.any(active >= mesh.points.shape[0])        # P2 edge midpoints press too
     ref = linearise(zero_state(setup), mesh, materials, contact_nodes="tied")
     assert not np.allclose(lin.B_K, ref.B_K)
 
