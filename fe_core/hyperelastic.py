@@ -53,7 +53,9 @@ single soft-tissue elements whose mean J is 1, 68 elements with λ_min < 0.2, an
 snapping back near 16 N. The price, measured on the cantilever below: P2–P1disc is as stiff as
 plain P2 on a coarse mesh (0.87 of the incompressible deflection at 10 × 2 × 2 cells, 0.94 at
 20 × 4 × 4, the same for K/μ = 10² and 10⁷: not locking, first-order convergent), where P2–P0
-gives 1.01 / 0.98.
+gives 1.01 / 0.98. On the finger it is therefore an option (``[grip] soft_tissue_pressure``),
+not the default: 2.4× the grip of P2–P0 at the same flexion on the test mesh, and the coarse
+ramp crawled at 0.4 N (issue 4's note).
 
 The pressure is p = U'(θ) (Pa, positive in tension). On P1 the element-constant pressure is
 plain P1 (J is element-constant) and locks: a K/μ = 10⁵ cantilever reaches 1.6 % of the
