@@ -88,7 +88,7 @@ __all__ = [
     "svk_energy", "svk_stress", "small_strain_energy", "small_strain_stress", "lame",
     "complex_step_tangent", "linear_tangent", "element_group", "group_response",
     "assemble_internal", "deformation_gradient", "n_unknowns", "equilibrium_pressure",
-    "condensed_response",
+    "condensed_response", "mean_pressure",
 ]
 
 
@@ -616,10 +616,10 @@ def _mixed_response(group, u, F, J, min_J, need_tangent, split=False):
             K_iso = _scatter_mat(group.dofs, Kiso_loc, ndof)
         Kl[:, :n, :n] += Kiso_loc
         K = _scatter_mat(dofs, Kl, ndof)
-    return GroupResponse(energy, f, K, K_iso, K_vol, min_J, _mean_pressure(group, p_e))
+    return GroupResponse(energy, f, K, K_iso, K_vol, min_J, mean_pressure(group, p_e))
 
 
-def _mean_pressure(group, p_e):
+def mean_pressure(group, p_e):
     """(E,) element-mean pressure (Pa) from the (E, n_p) pressure coefficients."""
     w = group.weights
     return np.einsum("eq,ek,qk->e", w, p_e, group.pressure_shape) / w.sum(axis=1)
@@ -676,7 +676,7 @@ def condensed_response(group: ElementGroup, u: np.ndarray, split: bool = True
     K_vol = _scatter_mat(group.dofs, Kc, ndof)
     return GroupResponse(energy, _scatter_vec(group.dofs, fu, ndof), K_iso + K_vol,
                          K_iso if split else None, K_vol if split else None, min_J,
-                         _mean_pressure(group, p_e))
+                         mean_pressure(group, p_e))
 
 
 def assemble_internal(groups: Sequence[ElementGroup], u: np.ndarray, need_tangent: bool = True

@@ -9,10 +9,10 @@ solve and the ROM work unchanged::
 Stiffness (total Lagrangian, tangent at the deformed base state u*):
 - every group's consistent tangent ∂f_int/∂u at u* (material + geometric, i.e. initial-stress
   terms), soft tissue with the preload's element pressures (``PreloadState.pressure_order``:
-  linear discontinuous by default, constant for P0 states) condensed per element
+  constant by default, linear discontinuous as an option) condensed per element
   (``fe_core.hyperelastic.condensed_response``; for P0 that is the mean-dilatation tangent) and
-  split into K_vol,g (volumetric: the condensed constraint and the pressure's geometric term) and K_iso,g (isochoric: ∂P_iso/∂F, material and
-  geometric). The Prony series acts on shear only (eq. 3), so K_iso,g is weighted by
+  split into K_vol,g (volumetric: the condensed constraint and the pressure's geometric term)
+  and K_iso,g (isochoric: ∂P_iso/∂F, material and geometric). The Prony series acts on shear only (eq. 3), so K_iso,g is weighted by
   w_g(ω) = g̃(ω)/g̃(0) (``fe_core.materials.deviatoric_weight_function`` of the long-term law the
   preload used: the static state is relaxed, the vibration sees the dynamic modulus).
   Weighting the whole isochoric tangent (its initial-stress part too) is the choice made here:
@@ -160,7 +160,8 @@ def finite_rotation_terms(state: PreloadState, mesh, materials: Mapping,
     if not np.any(q):
         return None, None
     setup = build_preload(mesh, materials, palm_arm, joints, contact,
-                          PreloadParams(pressure_order=state.pressure_order))
+                          PreloadParams(pressure_order=state.pressure_order,
+                                        contact_nodes=state.contact_nodes))
     prob = setup.problem
     if prob.rotations is None:
         return None, None

@@ -84,6 +84,7 @@ squeezing it (see ``moment_ratio`` in ``fingervib/default.toml``).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import logging
@@ -102,7 +103,8 @@ from . import joints as jt
 from .atomic import atomic_write
 from .finite_rotation import FaceRotations
 from .contact import OPEN, SLIP, STICK, ContactHistory, ContactParams, max_penetration
-from .hyperelastic import ElementGroup, deformation_gradient, element_group, n_unknowns
+from .hyperelastic import (ElementGroup, deformation_gradient, element_group, mean_pressure,
+                           n_unknowns)
 from .materials import LinearElastic, MooneyRivlin, long_term_ratio
 from .model import (REFERENCE_POINTS, ContactParams as LinearContactParams, JointParams,
                     face_coupling, joint_layout, joint_transform, skfem_mesh)
@@ -116,7 +118,7 @@ __all__ = ["PreloadParams", "PreloadSetup", "PreloadState", "GripPreloadError",
            "element_min_principal_log_strain", "element_jacobian_range",
            "zero_state", "long_term_material", "stiffness_modes", "static_law",
            "covering_stiffness_ratio", "SkinP2", "skin_p2",
-           "contact_node_positions",
+           "contact_node_positions", "p2_node_segment",
            "GRIP_RANGE_N", "SOFT_GROUPS", "check_grip_target", "make_linear_solver"]
 
 log = logging.getLogger(__name__)
@@ -357,6 +359,14 @@ def skin_p2(mesh, basis) -> SkinP2:
     return SkinP2(points_m=pts, facets=sub, areas_m2=jt.nodal_tributary_areas(pts, sub))
 
 
+def p2_node_segment(mesh, basis) -> np.ndarray:
+    """(N_P2,) segment index (0 distal, 1 middle, 2 proximal) of every P2 node."""
+    seg = np.zeros(basis.N, dtype=int)
+    eldofs = np.asarray(basis.element_dofs).T
+    seg[eldofs.ravel()] = np.repeat(np.asarray(mesh.element_segment), eldofs.shape[1])
+    return seg
+
+
 def contact_node_positions(mesh, state) -> tuple[np.ndarray, np.ndarray]:
     """(current positions (k, 3) m, segment index (k,)) of a state's contact candidates, for
     either contact-node set (P2 midpoints included when ``state.contact_nodes == 'p2'``)."""
@@ -365,10 +375,7 @@ def contact_node_positions(mesh, state) -> tuple[np.ndarray, np.ndarray]:
     ids = np.asarray(state.contact_node_ids, dtype=int)
     pts = skin_p2(mesh, basis).points_m
     u = np.asarray(state.displacement_m, dtype=float).reshape(-1, 3)
-    seg = np.zeros(basis.N, dtype=int)
-    eldofs = np.asarray(basis.element_dofs).T
-    seg[eldofs.ravel()] = np.repeat(np.asarray(mesh.element_segment), eldofs.shape[1])
-    return pts[ids] + u[ids], seg[ids]
+    return pts[ids] + u[ids], p2_node_segment(mesh, basis)[ids]
 
 
 def covering_penalty(layer: jt.CoveringLayer) -> tuple[float, float]:
@@ -435,6 +442,13 @@ class _PressureCondensation:
         self.p = p
         self.a = np.flatnonzero(mask)
 
+    def condense(self, K):
+        """(K_aa − K_ap K_pp⁻¹ K_pa (csr), K_ap, K_pa, K_pp⁻¹)."""
+        Kaa, Kap, Kpa, Kpp_inv = self.split(K)
+        Kc = (Kaa - Kap @ Kpp_inv @ Kpa).tocsr()
+        Kc.sum_duplicates()
+        return Kc, Kap, Kpa, Kpp_inv
+
     def split(self, K):
         """(K_aa, K_ap, K_pa, K_pp⁻¹) with K_pp⁻¹ inverted block by block (sparse)."""
         nb, k = self.blocks.shape
@@ -482,9 +496,7 @@ def make_linear_solver(backend: str = "auto", pressure_blocks: np.ndarray | None
         K = sp.csr_matrix(K)
         if pressure_blocks is not None and len(pressure_blocks):
             cond = _PressureCondensation(pressure_blocks, K.shape[0])
-            Kaa, Kap, Kpa, Kpp_inv = cond.split(K)
-            Kc = (Kaa - Kap @ Kpp_inv @ Kpa).tocsr()
-            Kc.sum_duplicates()
+            Kc, Kap, Kpa, Kpp_inv = cond.condense(K)
             fa = factor(Kc)
 
             class _F:  # the condensed factorisation as a solve of the full system
@@ -639,6 +651,7 @@ class PreloadSetup:
     palm_links: dict
     build_time_s: float = 0.0
     pressure_blocks: np.ndarray | None = None  # (n_el, n_p) q indices of element pressures
+    skin: SkinP2 | None = None         # the quadratic skin when contact_nodes == 'p2'
 
 
 def _reduction(mesh, vbasis, n_fe: int, n_p: int, joints: JointParams):
@@ -733,6 +746,7 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
     eps_p, ratio = covering_penalty(layer)
     if contact.tangential_ratio is not None:
         ratio = contact.tangential_ratio
+    skin = None
     if params.contact_nodes == "p2":
         skin = skin_p2(mesh, basis)
         pts, facets, all_areas = skin.points_m, skin.facets, skin.areas_m2
@@ -762,15 +776,14 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
         mvec[layout[f"{j}_flex"].start] = r
     prob = GripProblem(groups=groups, T=T, contact=cc, K_lump=K_lump, moment_vector=mvec,
                        rotations=rot if params.finite_rotations else None)
-    node_seg = np.zeros(basis.N, dtype=int)    # every P2 node (vertices first)
-    eldofs = np.asarray(basis.element_dofs).T
-    node_seg[eldofs.ravel()] = np.repeat(np.asarray(mesh.element_segment), eldofs.shape[1])
+    node_seg = p2_node_segment(mesh, basis)
     return PreloadSetup(mesh=mesh, materials=dict(materials), palm_arm=palm_arm, joints=joints,
                         contact_layer=layer, params=params, basis=basis, groups=groups, T=T,
                         n_fe=n_fe, n_free=n_free, layout=layout, problem=prob,
                         node_segment=node_seg, soft_group_index=soft_idx, palm_links=links,
                         build_time_s=time.perf_counter() - t0,
-                        pressure_blocks=_pressure_blocks(groups, soft_idx, n_fe, n_q, n_tot))
+                        pressure_blocks=_pressure_blocks(groups, soft_idx, n_fe, n_q, n_tot),
+                        skin=skin)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -952,9 +965,8 @@ def joint_rotations(q: np.ndarray, layout) -> dict[str, float]:
 def element_mean_pressure(group: ElementGroup, full: np.ndarray) -> np.ndarray:
     """(E,) element-mean pressure p (Pa) of a mixed soft-tissue group from the full vector."""
     E = len(group.dofs)
-    p_e = group.pressure_scale[:, None] * full[group.pressure_dofs.reshape(E, -1)]
-    w = group.weights
-    return np.einsum("eq,ek,qk->e", w, p_e, group.pressure_shape) / w.sum(axis=1)
+    return mean_pressure(group, group.pressure_scale[:, None]
+                         * full[group.pressure_dofs.reshape(E, -1)])
 
 
 def _make_state(setup: PreloadSetup, q: np.ndarray, s: float, cstate, history: ContactHistory,
@@ -1017,9 +1029,8 @@ def _uncovered_min_gap(setup: PreloadSetup, u: np.ndarray) -> float:
     """Smallest gap (m) to the covered handle of the skin nodes that are *not* contact
     candidates: they are not checked for contact, so a grip that brings one of them to the
     surface (g ≤ 0) is invalid (``preload_to_grips`` refuses it)."""
-    if setup.params.contact_nodes == "p2":
-        sk = skin_p2(setup.mesh, setup.basis)
-        pts, skin = sk.points_m, np.unique(sk.facets)
+    if setup.skin is not None:
+        pts, skin = setup.skin.points_m, np.unique(setup.skin.facets)
     else:   # the vertex-contact model's own check (its midpoints are not contact points)
         pts = np.asarray(setup.mesh.points, dtype=float)
         skin = np.unique(np.asarray(setup.mesh.skin_facets)[:, :3])
@@ -1247,6 +1258,22 @@ def preload_to_grips(setup: PreloadSetup, grips_N: Sequence[float],
     return [out[t] for t in targets]
 
 
+@contextlib.contextmanager
+def _at_state(setup: PreloadSetup, state: PreloadState):
+    """(FlexionControl, z = [q; s]) to evaluate the bordered problem at a stored state with
+    its own friction history; the setup's contact history is restored afterwards."""
+    prob = setup.problem
+    saved = prob.get_history()
+    try:
+        prob.set_history(ContactHistory(np.array(state.contact_multipliers_N, dtype=float),
+                                        np.array(state.contact_stick_points_m, dtype=float)))
+        ctl = FlexionControl(prob)
+        ctl.psi_path = (state.mean_flexion_rad, state.mean_flexion_rad)
+        yield ctl, np.concatenate([np.asarray(state.q, float), [state.moment_scale_Nm]])
+    finally:
+        prob.set_history(saved)
+
+
 def stiffness_modes(setup: PreloadSetup, state: PreloadState, k: int = 4,
                     shift: float = -1.0) -> list[dict]:
     """The k eigenpairs of the load-controlled tangent at ``state`` nearest ``shift``
@@ -1266,21 +1293,12 @@ def stiffness_modes(setup: PreloadSetup, state: PreloadState, k: int = 4,
     import scipy.sparse.linalg as spla
     chk = equilibrium_check(setup, state)          # same mesh, formulation, unknowns
     prob = setup.problem
-    saved = prob.get_history()
-    try:
-        prob.set_history(ContactHistory(np.array(state.contact_multipliers_N, dtype=float),
-                                        np.array(state.contact_stick_points_m, dtype=float)))
-        ctl = FlexionControl(prob)
-        ctl.psi_path = (state.mean_flexion_rad, state.mean_flexion_rad)
-        z = np.concatenate([np.asarray(state.q, float), [state.moment_scale_Nm]])
+    with _at_state(setup, state) as (ctl, z):
         _, Kz = ctl.residual_and_tangent(z, 1.0)
-    finally:
-        prob.set_history(saved)
     n = Kz.shape[0] - 1
     Kq = sp.csr_matrix(Kz)[:n][:, :n]
     cond = _PressureCondensation(setup.pressure_blocks, n)
-    Kaa, Kap, Kpa, Kpp_inv = cond.split(Kq)
-    Kc = (Kaa - Kap @ Kpp_inv @ Kpa).tocsc()
+    Kc = cond.condense(Kq)[0].tocsc()
     vals, vecs = spla.eigsh(0.5 * (Kc + Kc.T), k=k, sigma=shift, which="LM")
     el_nodes = np.asarray(setup.basis.element_dofs).T
     groups = np.asarray(setup.mesh.element_group)
@@ -1329,19 +1347,10 @@ def equilibrium_check(setup: PreloadSetup, state: PreloadState) -> dict:
     n_q = setup.T.shape[1]
     if np.shape(state.q) != (n_q,):
         raise ValueError(f"preload state has {np.size(state.q)} unknowns, the setup {n_q}")
-    prob = setup.problem
-    saved = prob.get_history()
-    try:
-        prob.set_history(ContactHistory(np.array(state.contact_multipliers_N, dtype=float),
-                                        np.array(state.contact_stick_points_m, dtype=float)))
-        ctl = FlexionControl(prob)
-        ctl.psi_path = (state.mean_flexion_rad, state.mean_flexion_rad)
-        z = np.concatenate([np.asarray(state.q, float), [state.moment_scale_Nm]])
+    with _at_state(setup, state) as (ctl, z):
         R = ctl.residual(z, 1.0)
         scale = ctl.force_scale(z, 1.0)
-        st = prob.contact_state(z[:-1], 1.0)
-    finally:
-        prob.set_history(saved)
+        st = setup.problem.contact_state(z[:-1], 1.0)
     fN = (st.normal_force[:, None] * st.normal).sum(axis=0)
     return {"residual_N": float(np.linalg.norm(R[:-1])), "force_scale_N": float(scale),
             "grip_force_N": float(np.linalg.norm(fN))}
