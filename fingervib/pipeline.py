@@ -168,7 +168,8 @@ def summary_entry(sweep: SweepResult) -> dict:
                                       "max_compressive_log_strain_per_segment",
                                       "soft_tissue_det_F_range",
                                       "newton_iterations", "load_steps", "cutbacks",
-                                      "preload_s", "moments_Nm", "n_contact_nodes")
+                                      "preload_s", "moments_Nm", "n_contact_nodes",
+                                      "covering_compression_m", "covering_compression_limit_m")
            if k in sweep.meta},
     }
 
@@ -329,6 +330,10 @@ def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: Stage
             + "/".join(f"{x / 1e3:.1f}" for x in state.max_contact_pressure_Pa)
             + f" kPa, max compressive log strain {state.max_compressive_log_strain:.3f}, "
             f"{state.newton_iterations} Newton iterations, {state.wall_time_s:.0f} s")
+        if state.max_penetration_m > state.penetration_tol_m:
+            log(f"preload {grip_label(g)} N: warning: the covering is compressed "
+                f"{state.max_penetration_m * 1e3:.3f} mm, beyond the "
+                f"{state.penetration_tol_m * 1e3:.3f} mm range of its linear layer law")
 
     try:
         states = preload_to_grips(setup, levels, on_level=store)
@@ -373,7 +378,11 @@ def preload_summary(state) -> dict:
             "newton_iterations": int(state.newton_iterations), "load_steps": int(state.n_steps),
             "cutbacks": int(state.n_cutbacks), "preload_s": round(float(state.wall_time_s), 1),
             "moments_Nm": [float(m) for m in state.moments_Nm],
-            "n_contact_nodes": int(state.n_in_contact)}
+            "n_contact_nodes": int(state.n_in_contact),
+            # the covering's compression and the range of its linear Winkler law (10 % of its
+            # thickness, fe_core.preload "The covering as the compliant contact surface")
+            "covering_compression_m": float(state.max_penetration_m),
+            "covering_compression_limit_m": float(state.penetration_tol_m)}
 
 
 #: below this smallest det F (soft tissue, degree-4 points) the preload's strains are flagged
