@@ -24,8 +24,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fe_core.mesh import MESH_PRESETS, cached_mesh  # noqa: E402
-from fe_core.preload import (GRIP_RANGE_N, GripPreloadError, build_preload,  # noqa: E402
-                             preload_to_grips)
+from fe_core.preload import GRIP_RANGE_N, GripPreloadError, preload_to_grips  # noqa: E402
 from fe_core.solvers import resolve_backend  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
 
@@ -39,25 +38,32 @@ def main(argv=None) -> int:
                     help="accepted targets (N); the paper's [10, 60] by default, wider to map "
                          "the trends below 10 N")
     ap.add_argument("--n-freq", type=int, default=60)
-    ap.add_argument("--soft-tissue-pressure", default="constant", choices=["constant", "linear"],
+    ap.add_argument("--soft-tissue-pressure", default=None, choices=["constant", "linear"],
                     help="element pressure of the soft tissue (config grip.soft_tissue_pressure)")
+    ap.add_argument("--config", default=None,
+                    help="TOML laid over the embedded default (as fingervib --config)")
+    ap.add_argument("--contact-nodes", default=None, choices=["vertices", "p2"],
+                    help="skin contact nodes (config contact.nodes); the config's by default")
     ap.add_argument("--cache", default=".cache/bench_preload")
     ap.add_argument("--out", default=".cache/bench_preload")
     args = ap.parse_args(argv)
     import logging
     logging.basicConfig(level=logging.INFO, format="%(message)s")
 
-    cfg = load_config()
-    mats = cfg.materials.as_dict()
+    cfg = load_config(args.config)
     mesh = cached_mesh(cfg.geometry, MESH_PRESETS[args.preset], args.cache)
-    from fe_core.preload import PreloadParams
-    setup = build_preload(mesh, mats, params=PreloadParams(
-        moment_ratio=tuple(cfg.grip.moment_ratio_dip_pip_mcp),
-        pressure_order={"constant": 0, "linear": 1}[args.soft_tissue_pressure]))
+    from dataclasses import replace
+
+    from fingervib import pipeline
+    pressure = args.soft_tissue_pressure or cfg.grip.soft_tissue_pressure
+    cfg = replace(cfg, grip=replace(cfg.grip, soft_tissue_pressure=pressure),
+                  contact=replace(cfg.contact, nodes=args.contact_nodes or cfg.contact.nodes))
+    setup = pipeline.preload_setup(cfg, mesh)  # the config's materials, joints, palm, contact
     print(f"preset {args.preset}: {mesh.n_nodes} nodes, {mesh.n_tets} tets, "
           f"{setup.T.shape[1]} unknowns, {len(setup.problem.contact.X)} contact candidates, "
           f"backend {resolve_backend(setup.params.backend)}, soft-tissue pressure "
-          f"{args.soft_tissue_pressure}, load {os.getloadavg()[0]:.2f}")
+          f"{pressure}, contact nodes {cfg.contact.nodes}, HCT radius fraction "
+          f"{cfg.geometry.hct_radius_fraction}, load {os.getloadavg()[0]:.2f}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     rows = []
@@ -71,7 +77,8 @@ def main(argv=None) -> int:
             from fe_core.harmonic import resonance_and_peak, solve_harmonic, transmissibility
             from fe_core.linearise import linearise
             t1 = time.perf_counter()
-            lin = linearise(st, mesh, mats)
+            materials, palm, joints, contact = pipeline._fe_params(cfg)
+            lin = linearise(st, mesh, materials, palm, joints, contact)
             f = np.geomspace(10.0, 5000.0, args.n_freq)
             fr = solve_harmonic(lin, f, progress=False)
             T = {s: transmissibility(fr.point(s), np.ones(3)) for s in ("distal", "middle",
