@@ -67,6 +67,9 @@ class SegmentGeometry:
             raise ValueError("SegmentGeometry: bone radii must be smaller than the skin radii")
 
 
+HCT_RADIUS_FRACTION_MAX = 0.8  # keeps ≥ 20 % of the soft-tissue wall round the joint discs
+
+
 @dataclass(frozen=True)
 class FingerGeometry:
     """Finger, nail, HCT and handle dimensions plus the pose parameters (m, rad)."""
@@ -74,6 +77,16 @@ class FingerGeometry:
     middle: SegmentGeometry = SegmentGeometry(0.025, 0.0090, 0.0082, 0.0035, 0.0030)
     proximal: SegmentGeometry = SegmentGeometry(0.044, 0.0105, 0.0092, 0.0045, 0.0038)
     hct_thickness_m: float = 0.0015  # hard connective tissue disc at each joint end
+    # Radial extent of the HCT discs, as the fraction of the way from the bone's radius to the
+    # skin's at that end: 0 = a disc of the bone's cross-section (articular cartilage only);
+    # larger includes the ligaments round the joint (collateral ligaments, volar plate, joint
+    # capsule), which the paper lumps into the "hard connective tissues (i.e., articular
+    # cartilage and ligament)". 0.6 (default): at the PIP the disc is 6.8 mm in radius in a
+    # 9 mm finger, i.e. the joint takes ~75 % of the finger's width, as a finger's joints do
+    # (only skin and a thin subcutis over the knuckles). Why it matters: the joint moments
+    # reach the bone through the discs in bending; with bone-wide discs the 4 MPa PIP disc and
+    # the soft tissue round its rim crush at ~16 N (fe_core.preload, "HCT discs").
+    hct_radius_fraction: float = 0.6
     nail_thickness_m: float = 0.0006
     handle_radius_m: float = 0.020  # 40 mm external diameter
     covering_thickness_m: float = 0.0015
@@ -97,6 +110,10 @@ class FingerGeometry:
                      "covering_thickness_m", "contact_gap_m", "nail_length_m", "nail_width_m"):
             if getattr(self, name) <= 0.0:
                 raise ValueError(f"FingerGeometry.{name} must be > 0")
+        if not 0.0 <= self.hct_radius_fraction <= HCT_RADIUS_FRACTION_MAX:
+            raise ValueError(f"FingerGeometry.hct_radius_fraction = {self.hct_radius_fraction} "
+                             f"must be in [0, {HCT_RADIUS_FRACTION_MAX}] (1 would leave no soft "
+                             "tissue round the joint)")
         for seg in SEGMENTS:
             if 2.0 * self.hct_thickness_m >= frustum_length(self, seg):
                 raise ValueError(f"FingerGeometry: HCT discs do not fit in the {seg} segment")
@@ -108,6 +125,16 @@ class FingerGeometry:
 
     def segment(self, name: str) -> SegmentGeometry:
         return getattr(self, name)
+
+
+def hct_radius(geometry: FingerGeometry, name: str, x: float) -> float:
+    """Radius of the segment's HCT disc at local x (m): bone radius + hct_radius_fraction ×
+    (skin radius − bone radius), both interpolated linearly along the frustum."""
+    seg = geometry.segment(name)
+    lf = frustum_length(geometry, name)
+    rb = seg.bone_radius_proximal_m + (seg.bone_radius_distal_m - seg.bone_radius_proximal_m) * x / lf
+    rs = seg.radius_proximal_m + (seg.radius_distal_m - seg.radius_proximal_m) * x / lf
+    return rb + geometry.hct_radius_fraction * (rs - rb)
 
 
 def has_tip(name: str) -> bool:
@@ -136,10 +163,21 @@ def segment_volume(geometry: FingerGeometry, name: str) -> float:
 
 
 def core_volume(geometry: FingerGeometry, name: str) -> float:
-    """Analytic volume of bone + HCT of a segment (m³): the inner frustum."""
+    """Analytic volume of bone + HCT of a segment (m³): the bone's inner frustum between the
+    HCT discs plus each disc's frustum (``hct_radius``; the distal tip end has no disc)."""
     seg = geometry.segment(name)
-    return frustum_volume(frustum_length(geometry, name), seg.bone_radius_proximal_m,
-                          seg.bone_radius_distal_m)
+    lf, t = frustum_length(geometry, name), geometry.hct_thickness_m
+
+    def r_bone(x):
+        return seg.bone_radius_proximal_m + (seg.bone_radius_distal_m
+                                             - seg.bone_radius_proximal_m) * x / lf
+
+    x_hi = lf if has_tip(name) else lf - t
+    v = frustum_volume(x_hi - t, r_bone(t), r_bone(x_hi))
+    v += frustum_volume(t, hct_radius(geometry, name, 0.0), hct_radius(geometry, name, t))
+    if not has_tip(name):
+        v += frustum_volume(t, hct_radius(geometry, name, lf - t), hct_radius(geometry, name, lf))
+    return v
 
 
 # ----------------------------------------------------------------------------- pose

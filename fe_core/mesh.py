@@ -41,7 +41,7 @@ import numpy as np
 
 from fe_core.atomic import atomic_write
 from fe_core.geometry import (SEGMENTS, FingerGeometry, MeshSpec, SegmentFrame, frustum_length,
-                              has_tip, solve_grip_pose)
+                              has_tip, hct_radius, solve_grip_pose)
 
 __all__ = ["MESH_CODE_VERSION", "GROUP_NAMES", "MESH_PRESETS", "JointFrame", "FingerMesh",
            "MeshSpec", "mesh_finger", "mesh_key", "cached_mesh", "to_skfem", "to_meshio",
@@ -310,12 +310,12 @@ def _build_segment(gmsh, geometry: FingerGeometry, name: str) -> dict[int, str]:
     inputs.append((3, occ.addCone(t, 0, 0, x_hi - t, 0, 0, _bone_radius(geometry, name, t),
                                   _bone_radius(geometry, name, x_hi))))
     groups.append("bone")
-    inputs.append((3, occ.addCone(0, 0, 0, t, 0, 0, seg.bone_radius_proximal_m,
-                                  _bone_radius(geometry, name, t))))
+    inputs.append((3, occ.addCone(0, 0, 0, t, 0, 0, hct_radius(geometry, name, 0.0),
+                                  hct_radius(geometry, name, t))))
     groups.append(_HCT_GROUP[(name, "prox")])
     if not tip:
-        inputs.append((3, occ.addCone(lf - t, 0, 0, t, 0, 0, _bone_radius(geometry, name, lf - t),
-                                      seg.bone_radius_distal_m)))
+        inputs.append((3, occ.addCone(lf - t, 0, 0, t, 0, 0, hct_radius(geometry, name, lf - t),
+                                      hct_radius(geometry, name, lf))))
         groups.append(_HCT_GROUP[(name, "dist")])
     else:
         # nail: the outer 0.6 mm shell, cut to a dorsal plate ending 0.4 tip radii into the tip
@@ -463,11 +463,11 @@ def _boundary_facets(points: np.ndarray, tets: np.ndarray) -> np.ndarray:
 
 
 def _end_planes(geometry: FingerGeometry, name: str) -> list[tuple[str, float, float]]:
-    """(end, local x, bone radius) of each joint end face of a segment."""
+    """(end, local x, HCT disc radius) of each joint end face of a segment."""
     seg = geometry.segment(name)
-    ends = [("prox", 0.0, seg.bone_radius_proximal_m)]
+    ends = [("prox", 0.0, hct_radius(geometry, name, 0.0))]
     if not has_tip(name):
-        ends.append(("dist", seg.length_m, seg.bone_radius_distal_m))
+        ends.append(("dist", seg.length_m, hct_radius(geometry, name, seg.length_m)))
     return ends
 
 

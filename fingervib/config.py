@@ -62,6 +62,7 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "friction_coefficient": (0.0, 5.0),
     "mass_kg": (1e-4, 100.0),
     "link_half_angle_deg": (0.0, 90.0),
+    "hct_radius_fraction": (0.0, 0.8),  # fe_core.geometry.HCT_RADIUS_FRACTION_MAX
     "moving_mass_kg": (1e-4, 100.0),
     "force_factor_N_per_A": (1e-3, 1e4),
     "coil_resistance_ohm": (1e-4, 1e4),

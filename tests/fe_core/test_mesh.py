@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from fe_core.geometry import (SEGMENTS, FingerGeometry, core_volume, frustum_length,
-                              segment_volume)
+                              frustum_volume, hct_radius, segment_volume)
 from fe_core.mesh import (GROUP_NAMES, MESH_PRESETS, FingerMesh, cached_mesh, mesh_finger,
                           mesh_key, tet_volumes, to_meshio, to_skfem)
 
@@ -142,11 +142,48 @@ def test_end_faces_are_bone_hct_discs(mesh):
         g = GEOM.segment(seg)
         loc = _local(mesh, seg, ids)
         np.testing.assert_allclose(loc[:, 0], frac * g.length_m, atol=TOL)
-        rb = g.bone_radius_distal_m if frac else g.bone_radius_proximal_m
+        rb = hct_radius(GEOM, seg, frac * frustum_length(GEOM, seg))  # the disc's face radius
         assert np.hypot(loc[:, 1], loc[:, 2]).max() <= rb + TOL
         assert np.hypot(loc[:, 1], loc[:, 2]).max() >= 0.99 * rb  # the rim is in the set
         hct_nodes = np.unique(mesh.tets[mesh.group_elements(group)])
         assert np.all(np.isin(ids, hct_nodes)), set_name
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.6])
+def test_hct_disc_width_follows_its_fraction(fraction):
+    """hct_radius_fraction 0 (bone-wide discs) and 0.6 (the default, discs that include the
+    ligaments): each end face is the disc's face, and each disc's volume is its analytic
+    frustum's (rtol 0.15: the coarse disc rim is a polygon of ~12 edges, measured −3 … −9 %)."""
+    geom = dataclasses.replace(GEOM, hct_radius_fraction=fraction)
+    wide = mesh_finger(geom, SPEC)
+    t = geom.hct_thickness_m
+    vol = tet_volumes(wide.points, wide.tets)
+    cases = {"end_dip_distal": ("distal", "prox", "hct_dip"),
+             "end_pip_middle": ("middle", "prox", "hct_pip"),
+             "end_pip_proximal": ("proximal", "dist", "hct_pip"),
+             "end_mcp_proximal": ("proximal", "prox", "hct_mcp")}
+    for set_name, (seg, end, group) in cases.items():
+        lf = frustum_length(geom, seg)
+        x0, x1 = (0.0, t) if end == "prox" else (lf - t, lf)
+        r_face = hct_radius(geom, seg, x0 if end == "prox" else x1)
+        g = geom.segment(seg)
+        r_bone = g.bone_radius_proximal_m if end == "prox" else g.bone_radius_distal_m
+        if fraction:
+            assert r_face > 1.5 * r_bone  # the face reaches well into what was soft tissue
+        else:
+            assert r_face == pytest.approx(r_bone, rel=1e-12)
+        loc = _local(wide, seg, wide.node_sets[set_name])
+        radial = np.hypot(loc[:, 1], loc[:, 2])
+        assert radial.max() <= r_face + TOL and radial.max() >= 0.99 * r_face, set_name
+        in_disc = (wide.element_segment == SEGMENTS.index(seg)) & \
+            (wide.element_group == GROUP_NAMES.index(group))
+        centroid_x = wide.segment_frames[seg].to_local(
+            wide.points[wide.tets[in_disc]].mean(axis=1))[:, 0]
+        near = np.abs(centroid_x - 0.5 * (x0 + x1)) < t
+        exact = frustum_volume(t, hct_radius(geom, seg, x0), hct_radius(geom, seg, x1))
+        assert vol[in_disc][near].sum() == pytest.approx(exact, rel=0.15), set_name
+    with pytest.raises(ValueError, match="hct_radius_fraction"):
+        dataclasses.replace(GEOM, hct_radius_fraction=0.9)
 
 
 def test_joint_frames_coincide_with_segment_apices(mesh):

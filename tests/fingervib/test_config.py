@@ -44,6 +44,7 @@ def test_default_reproduces_table_1_and_2():
     ({"frequency": {"f_min_Hz": 100.0, "f_max_Hz": 50.0}}, ["f_min_Hz", "f_max_Hz"]),
     ({"materials": {"soft_distal": {"prony": {"g": [0.5, 0.4, 0.2]}}}}, ["sum of g_i"]),
     ({"excitation": {"direction": [1.0, 1.0]}}, ["excitation.direction", "3 entries"]),
+    ({"geometry": {"hct_radius_fraction": 0.9}}, ["geometry.hct_radius_fraction", "0.9", "0.8]"]),
 ])
 def test_bad_values_are_rejected_by_name(override, words):
     with pytest.raises(ConfigError) as info:
