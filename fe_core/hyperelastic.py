@@ -48,7 +48,8 @@ and discontinuous between elements (four unknowns per element, still condensable
 element), so the constraint is that the *best linear fit* of J − 1 over each element vanishes,
 not only its mean. Why: P2–P0 leaves every zero-mean variation of J inside an element free of
 bulk energy, and under the grip's ~100 kPa pressure the initial-stress term drives exactly such
-modes — measured on the coarse finger at 15 N: det F from −0.34 to 3.3 at degree-4 points inside
+modes — measured on the coarse finger at 15 N (with bone-wide HCT discs, whose crushed rim was
+the main source; fe_core.preload "HCT discs"): det F from −0.34 to 3.3 at degree-4 points inside
 single soft-tissue elements whose mean J is 1, 68 elements with λ_min < 0.2, and the grip ramp
 snapping back near 16 N. The price, measured on the cantilever below: P2–P1disc is as stiff as
 plain P2 on a coarse mesh (0.87 of the incompressible deflection at 10 × 2 × 2 cells, 0.94 at

@@ -40,10 +40,14 @@ tangential (sticking) penalty is the layer's shear stiffness μ_c / t, ratio 1/3
 penetration g < 0 is then the covering's compression, physical, not an error: the tissue under
 it (μ ≈ 3.4–3.9 kPa, 3–8 mm thick, E ≈ 3μ) has a foundation stiffness E_t / h_t ≲ 4·10⁶ Pa/m,
 ≥ 100× softer (``covering_stiffness_ratio``; tested), so the covering is "virtually rigid
-relative to the soft tissues" as the paper says. Penetration tolerance: 10 % of the covering
-thickness (0.15 mm), the range where a linear Winkler layer is a fair model; only beyond it
-do augmented-Lagrangian passes stiffen the contact (``fe_core.nonlinear.StaticProblem.augment``),
-so every accepted state satisfies max penetration ≤ tolerance.
+relative to the soft tissues" as the paper says. The compression is not limited by
+augmented-Lagrangian passes (they are off for a compliant layer,
+``fe_core.nonlinear.StaticProblem.augment``: it is the covering's physics, not a constraint
+violation). ``penetration_tol`` (10 % of the thickness, 0.15 mm) is the range where a linear
+Winkler layer is a fair model; a state beyond it is flagged (``PreloadState.max_penetration_m``,
+``covering_compression_ok``; the pipeline logs it and writes it to summary.json). Measured on
+the coarse finger (vertex contact): 0.15 mm at 15 N, 0.24 mm at 30 N (16 %); an incompressible
+neo-Hookean layer would be ~20 % stiffer than the linear law there.
 
 Grip force (definition)
 -----------------------
@@ -72,6 +76,25 @@ Root search
 falsi on G(ψ), restarting from the ramp's converged state just below the target (a monotone
 loading path for the friction history) until |G / G_target − 1| ≤ 0.5 %. One ramp serves all
 levels.
+
+HCT discs: the joint moments reach the bones through them in bending
+-------------------------------------------------------------------
+The moments act on the rigid end faces (the apices "constrained by the end surface of the
+corresponding connective tissue/bony segment"), so each HCT disc carries its joint's moment to
+its bone in bending, σ ≈ 4 M / (π r³) for a disc of radius r. With discs as wide as the bone
+(r 3.5 mm at the PIP, ``FingerGeometry.hct_radius_fraction = 0``) the 4 MPa PIP disc cannot do
+that: at 15 N (M_pip 0.24 N·m, σ ≈ 7 MPa) its principal stretches ran 0.29…3.1 and the single
+layer of soft elements round its rim inverted (det F −0.34 at degree-4 points; 35 of the 92
+soft elements with det F < 0.3 touched the PIP disc), and every ramp stalled at ~16 N
+(sessions 2–4). The paper's HCT is "articular cartilage and ligament", and a finger's joints
+fill most of its width, so the discs are widened into the soft tissue by default
+(``hct_radius_fraction`` 0.6: r 6.8 mm at the PIP; the end faces widen with them). Measured on
+the coarse finger (0.3:1:3, vertex contact, stagnation acceptance on): 15 / 30 / 50 N in one
+ramp, 589 / 776 / 1110 s; at 30 N 2 soft elements at the PIP rim have det F < 0.3 (min
+−0.08; with bone-wide discs 35 at 15 N), and the worst are now at the distal pad (−0.17),
+the next limiter (at 50 N soft det F reaches −0.54: its peak strains are flagged). A stiffer
+bone-wide PIP disc (E 17.5 MPa, not the paper's) reached 30 N too but peaked at 42 N, where
+the finger slides round the handle (a limit point of this moment ratio).
 
 Torque about the handle axis (a property of the model, measured)
 ---------------------------------------------------------------
@@ -124,7 +147,7 @@ __all__ = ["PreloadParams", "PreloadSetup", "PreloadState", "GripPreloadError",
 log = logging.getLogger(__name__)
 
 # Bump when a change alters the preloaded state for the same inputs (part of the cache key).
-PRELOAD_CODE_VERSION = "preload-1"
+PRELOAD_CODE_VERSION = "preload-2"  # 2: Newton stagnation acceptance on by default
 
 SEGMENTS = ("distal", "middle", "proximal")
 SOFT_GROUPS = ("soft_distal", "soft_middle", "soft_proximal")
@@ -147,16 +170,22 @@ def _default_newton() -> NewtonOptions:
     # PARDISO's perturbed pivots on the indefinite u–p tangent make the last ones linear);
     # growing only below 6 kept the increment at its first value for hundreds of steps.
     # increments are set per path by _Runner (in rad of mean flexion), these are fallbacks
-    # Stagnation acceptance (NewtonOptions.stagnation_rtol) is off here. With contact on
-    # every P2 skin node Newton cycles past ~12.5 N (coarse finger: best |R| 3.5e-3 N, then
-    # 1e-3…1e-1 N against a 1e-4 N tolerance, 0.002 rad per minute) and stagnation_rtol=1e-4
-    # carried that ramp to 16.5 N; but with the default vertex contact the accepted imprecise
-    # states changed the test mesh's path, which then diverged at 1.35 N (measured). Enable
-    # it per run with PreloadParams(newton=replace(_default_newton(), stagnation_rtol=1e-4)).
+    # Stagnation acceptance: a step whose best iterate is ≤ 1e-4 of the force scale and has
+    # not improved for 6 iterations is accepted. Why: the frictional contact is C¹, not C²,
+    # and near a switching node Newton reaches ~1e-6 of the scale and cycles. Measured on the
+    # coarse finger with the wide HCT discs (FingerGeometry.hct_radius_fraction 0.6):
+    # - strict, the ramp reached 15 and 30 N, then crawled from 33 N (|R| 3e-5…1e-4 N against
+    #   a 1.7e-4 N tolerance, cutback after cutback);
+    # - accepting only at the 25th iteration (what would otherwise be a cutback) it passed
+    #   33 N at 0.005 rad per minute, ~45 min more to 50 N (the steps never grow);
+    # - with this setting it reached 50 N in 1110 s (15 / 30 N at 589 / 776 s, the same states
+    #   as strict: no step before 30 N stagnates); the accepted residuals were 3e-5…7e-3 N.
+    # The price: on the small test mesh an accepted step at 1.1 N leads where the ramp cannot
+    # advance, so tests/fe_core/test_preload.py's root search runs strict (2 N in ~400 s).
     return NewtonOptions(rtol=1e-6, atol=2e-5, energy_rtol=1e-9, initial_step=0.05,
                          max_step=0.2, max_iter=25,
                          min_step=1e-4, tangent_predictor=True, secant_predictor=True,
-                         easy_iterations=10)
+                         easy_iterations=10, stagnation_rtol=1e-4, stagnation_iterations=6)
 
 
 @dataclass(frozen=True)
@@ -295,9 +324,10 @@ def static_law(name: str, m):
     Soft tissue: its long-term Mooney–Rivlin. Bone and nail: St Venant–Kirchhoff. Hard
     connective tissue (E = 4–17.5 MPa): the compressible neo-Hookean law with the same small-
     strain moduli, W = μ/2 (Ī1 − 3) + (J − 1)²/D1 with μ = E/(2(1+ν)), D1 = 2/K (eq. 1 with
-    C10 = μ/2, C01 = C11 = 0) — why: the thin HCT discs carry the joint moments and reach
-    ~40 % compression, where SVK's stress peaks and turns (λ = 1/√3) and its elements invert
-    (measured: det F < 0 in 'hct_pip' at s ≈ 0.043 N·m); the neo-Hookean isochoric part grows
+    C10 = μ/2, C01 = C11 = 0) — why: the thin HCT discs carry the joint moments in bending
+    (module docstring, "HCT discs") and reach ~40 % compression, where SVK's stress peaks and
+    turns (λ = 1/√3) and its elements invert (measured with bone-wide discs: det F < 0 in
+    'hct_pip' at s ≈ 0.043 N·m); the neo-Hookean isochoric part grows
     without bound as J → 0. Both equal linear elasticity at small strain, which is all the
     paper's "linearly elastic" specifies.
     """

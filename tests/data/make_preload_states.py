@@ -7,9 +7,9 @@ Runs the pipeline's preload stage (``fingervib.pipeline.preload_stage``: one fle
 re-checks each state's equilibrium with ``fe_core.preload.equilibrium_check`` and copies it
 here as ``preload_<G>N.npz``. Needed when the coarse mesh (gmsh, ``fe_core.mesh``) or the
 preload's physics change; tests/fingervib/test_system_preloaded.py says so when it is.
-Measured here (2 cores, one other job): 788 s. The paper's 30 and 50 N are not shipped: on the
-coarse preset the ramp's grip saturates near 16 N (issue 4's note; ``PreloadParams``' limit-point
-detector ends such a ramp with GripNotReachedError).
+Measured here (2 cores, one other job): ~600 s. Only 15 N is shipped, because the tests that
+use it (co-simulation against the monolithic solve) cost minutes per level; the ramp reaches
+30 and 50 N too (``bench/bench_preload.py``, 1110 s to 50 N).
 """
 from __future__ import annotations
 

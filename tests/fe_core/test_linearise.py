@@ -16,7 +16,7 @@ from fe_core.solvers import is_symmetric
 from fingervib.config import load_config
 
 TEST_SPEC = MeshSpec(h_m=0.006, nail_h_m=0.004, core_circle_divisions=4)
-MEAN_FLEXION_RAD = 0.03  # measured: ~0.13 N of grip, ~30 nodes in contact on this mesh
+MEAN_FLEXION_RAD = 0.03  # measured: 0.26 N of grip, 81 nodes in contact on this mesh
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +78,11 @@ def grip_model(mesh, materials):
     # contact on every P2 skin node (PreloadParams.contact_nodes='p2'): its midpoints enter
     # the linearisation as springs too; the vertex-contact default is linearised by
     # tests/fingervib/test_system_preloaded.py on the shipped coarse 15 N state
-    setup_p2 = build_preload(mesh, materials, params=PreloadParams(contact_nodes="p2"))
+    # strict Newton: the default's stagnation acceptance stalls this small mesh's P2 ramp at
+    # ψ ≈ 0.02 (measured; strict: ψ 0.03 in ~170 s, 0.26 N, 61 midpoints pressing)
+    strict = dataclasses.replace(PreloadParams().newton, stagnation_rtol=None)
+    setup_p2 = build_preload(mesh, materials,
+                             params=PreloadParams(contact_nodes="p2", newton=strict))
     st = solve_flexion(setup_p2, MEAN_FLEXION_RAD)
     return st, linearise(st, mesh, materials)
 

@@ -1,11 +1,12 @@
 """Static grip preload on a coarser-than-coarse finger mesh (fe_core.preload).
 
-One preload to a 10 N grip is shared by the tests (module fixture); the failure tests use
+One preload to a 2 N grip is shared by the tests (module fixture); the failure tests use
 small step budgets or moment caps so they stop early.
 """
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -23,8 +24,8 @@ from fingervib.config import load_config
 
 # h 6 mm, nail 4 mm, 4 divisions round the thinnest bone: 1085 nodes, 4384 tets (P2 ~21k DOF)
 TEST_SPEC = MeshSpec(h_m=0.006, nail_h_m=0.004, core_circle_divisions=4)
-# a small target: the root search itself is what is tested here (measured: ~2 N at a mean
-# flexion of ~0.17 rad on this mesh, ~3 min); the paper's 15-50 N levels run in bench/
+# a small target: the root search itself is what is tested here (measured: 2 N at a mean
+# flexion of 0.093 rad on this mesh, ~7 min); the paper's 15-50 N levels run in bench/
 TARGET_N = 2.0
 TEST_RANGE_N = (1.0, 60.0)
 
@@ -46,7 +47,13 @@ def mesh(cfg, tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def setup(mesh, materials):
-    return build_preload(mesh, materials)
+    # Strict Newton (no stagnation acceptance): on this small mesh the default's stagnation
+    # acceptance takes a step at ψ 0.0725 rad (1.1 N) from which the ramp cannot advance
+    # (measured); strictly, the ramp cuts back there and reaches 2 N in ~400 s. The
+    # default is exercised on the coarse finger (tests/fingervib/test_system_preloaded.py's
+    # shipped state, bench/bench_preload.py to 50 N).
+    strict = replace(PreloadParams().newton, stagnation_rtol=None)
+    return build_preload(mesh, materials, params=PreloadParams(newton=strict))
 
 
 @pytest.fixture(scope="module")
