@@ -81,7 +81,7 @@ FORCE_WEIGHT_HZ = (2.0, 5.0, 20000.0)
 FEEDTHROUGH_LAG_HZ = 1.0e6
 BANDS = (("below_10Hz", 0.0, 10.0, None), ("10_1000Hz", 10.0, 1000.0, 1.0),
          ("1_5kHz", 1000.0, 5000.0, 3.0))
-ROM_CODE_VERSION = "system-rom-2"  # 2: 24 validation solves
+ROM_CODE_VERSION = "system-rom-3"  # 2: 24 validation solves; 3: orders 54-90, 20 VF iterations
 
 
 # ----------------------------------------------------------------------------------------------
@@ -212,13 +212,17 @@ def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", 
     Why 24 validation solves (~16 in 10–1000 Hz, 0.12 decade apart): with 8 the stated error
     of the preloaded 10 N coarse finger was 0.49 % of peak while a direct solve at 180 Hz,
     between two validation points, showed 1.05 %.
+    Why orders 54–90 and 20 vector-fitting iterations: on the coarse 15 N finger with the wide
+    HCT discs (FingerGeometry.hct_radius_fraction 0.6) orders ≤ 78 with 12 iterations ended
+    at 1.06 % of peak in 10–1000 Hz after three rounds (more solves, n_initial 80: 1.57 %);
+    these settings reached 0.98 % / 2.08 % at order 84 in 280 s.
     """
     from fe_core.rom import ReducedModel, VectorFittingReductor, curve_peaks
     t0 = time.perf_counter()
     sampler = finger_sampler(split, backend)
     kw = dict(f_min_hz=10.0, f_max_hz=5000.0, low_freqs_hz=(0.05, 0.2, 0.5, 1.0, 2.0, 5.0),
               n_initial=62, holdout_fractions=(0.2, 0.45, 0.7, 0.9), max_solves=92,
-              min_order=48, max_order=78, n_iter=12, bands=BANDS)
+              min_order=54, max_order=90, n_iter=20, bands=BANDS)
     kw.update(reductor_kw)
     red = VectorFittingReductor(sampler, ROM_INPUTS[:6], OUTPUTS, name="finger_fe_rom",
                                 grip_force_N=grip_N, verbose=verbose, **kw)
