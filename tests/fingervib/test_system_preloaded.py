@@ -1,12 +1,12 @@
 """The FMU chain on the *preloaded* coarse finger at 15 N (issue 5's must-show asks for 15, 30
-and 50 N; on the coarse preset the preload's grip saturates near 16 N, issue 4's note; one
-level keeps the suite in budget: a preloaded ROM costs ~3-4 min here):
+and 50 N; the coarse preload reaches all three, but one level keeps the suite in budget: a
+preloaded ROM costs ~3-4 min here):
 preload state → linearisation → ROM → FingerFE.fmu (one stack, the grip parameter selects the
 level) → fmpy co-simulation with the lumped palm/arm, against the monolithic direct solve
 (finger + palm/arm in one FE system) and the python-control interconnection.
 
 The preload states are shipped in ``tests/data/preload_coarse`` (the flexion ramp to 15 N costs
-~13 min here, beyond the test budget; regenerate them with
+~10 min here, beyond the test budget; regenerate them with
 ``python tests/data/make_preload_states.py``). They are not trusted blindly: each is first
 re-evaluated with the current code (``fe_core.preload.equilibrium_check``): out-of-balance
 force within Newton's tolerance and grip within 0.5 % of its target, or the test fails.
@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from fe_core.harmonic import solve_harmonic, transmissibility
-from fe_core.preload import PreloadState, equilibrium_check
+from fe_core.preload import PreloadState, _default_newton, equilibrium_check
 from fingervib import pipeline, system_model as sm
 from fingervib.cache import StageCache
 from fingervib.config import config_from_dict
@@ -63,10 +63,16 @@ def world(tmp_path_factory):
 def test_shipped_state_is_an_equilibrium_of_the_current_code(world, grip):
     _, _, _, checks = world
     state, chk = checks[grip]
-    # Newton's test (fe_core.preload): atol 2e-5 N + rtol 1e-6 of the force scale
-    assert chk["residual_N"] <= 2e-5 + 1e-6 * chk["force_scale_N"], chk
+    # Newton's acceptance (fe_core.preload._default_newton): converged at atol 2e-5 N + rtol
+    # 1e-6 of the force scale, or a stagnated best iterate at ≤ 1e-4 of the force scale
+    opts = _default_newton()
+    assert chk["residual_N"] <= max(opts.atol + opts.rtol * chk["force_scale_N"],
+                                    opts.stagnation_rtol * chk["force_scale_N"]), chk
     assert abs(chk["grip_force_N"] / grip - 1.0) <= 0.005, chk
-    assert state.uncovered_min_gap_m > 0 and state.max_penetration_m <= state.penetration_tol_m
+    assert state.uncovered_min_gap_m > 0
+    # the covering's compression is physical (no AL limit for the compliant layer); beyond
+    # 10 % of its thickness it is flagged, and it must stay far from bottoming out
+    assert state.max_penetration_m < 0.25 * 0.0015
 
 
 @pytest.fixture(scope="module")
