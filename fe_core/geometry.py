@@ -127,14 +127,25 @@ class FingerGeometry:
         return getattr(self, name)
 
 
-def hct_radius(geometry: FingerGeometry, name: str, x: float) -> float:
-    """Radius of the segment's HCT disc at local x (m): bone radius + hct_radius_fraction ×
-    (skin radius − bone radius), both interpolated linearly along the frustum."""
+def bone_radius(geometry: FingerGeometry, name: str, x: float) -> float:
+    """Bone radius at local x on the frustum part (m), linear from proximal to distal."""
     seg = geometry.segment(name)
     lf = frustum_length(geometry, name)
-    rb = seg.bone_radius_proximal_m + (seg.bone_radius_distal_m - seg.bone_radius_proximal_m) * x / lf
-    rs = seg.radius_proximal_m + (seg.radius_distal_m - seg.radius_proximal_m) * x / lf
-    return rb + geometry.hct_radius_fraction * (rs - rb)
+    return seg.bone_radius_proximal_m + (seg.bone_radius_distal_m - seg.bone_radius_proximal_m) * x / lf
+
+
+def skin_radius(geometry: FingerGeometry, name: str, x: float) -> float:
+    """External (skin) radius at local x on the frustum part (m)."""
+    seg = geometry.segment(name)
+    lf = frustum_length(geometry, name)
+    return seg.radius_proximal_m + (seg.radius_distal_m - seg.radius_proximal_m) * x / lf
+
+
+def hct_radius(geometry: FingerGeometry, name: str, x: float) -> float:
+    """Radius of the segment's HCT disc at local x (m): bone radius + hct_radius_fraction ×
+    (skin radius − bone radius)."""
+    rb = bone_radius(geometry, name, x)
+    return rb + geometry.hct_radius_fraction * (skin_radius(geometry, name, x) - rb)
 
 
 def has_tip(name: str) -> bool:
@@ -165,15 +176,9 @@ def segment_volume(geometry: FingerGeometry, name: str) -> float:
 def core_volume(geometry: FingerGeometry, name: str) -> float:
     """Analytic volume of bone + HCT of a segment (m³): the bone's inner frustum between the
     HCT discs plus each disc's frustum (``hct_radius``; the distal tip end has no disc)."""
-    seg = geometry.segment(name)
     lf, t = frustum_length(geometry, name), geometry.hct_thickness_m
-
-    def r_bone(x):
-        return seg.bone_radius_proximal_m + (seg.bone_radius_distal_m
-                                             - seg.bone_radius_proximal_m) * x / lf
-
     x_hi = lf if has_tip(name) else lf - t
-    v = frustum_volume(x_hi - t, r_bone(t), r_bone(x_hi))
+    v = frustum_volume(x_hi - t, bone_radius(geometry, name, t), bone_radius(geometry, name, x_hi))
     v += frustum_volume(t, hct_radius(geometry, name, 0.0), hct_radius(geometry, name, t))
     if not has_tip(name):
         v += frustum_volume(t, hct_radius(geometry, name, lf - t), hct_radius(geometry, name, lf))

@@ -41,7 +41,8 @@ import numpy as np
 
 from fe_core.atomic import atomic_write
 from fe_core.geometry import (SEGMENTS, FingerGeometry, MeshSpec, SegmentFrame, frustum_length,
-                              has_tip, hct_radius, solve_grip_pose)
+                              bone_radius, has_tip, hct_radius, skin_radius,
+                              solve_grip_pose)
 
 __all__ = ["MESH_CODE_VERSION", "GROUP_NAMES", "MESH_PRESETS", "JointFrame", "FingerMesh",
            "MeshSpec", "mesh_finger", "mesh_key", "cached_mesh", "to_skfem", "to_meshio",
@@ -265,19 +266,6 @@ def _gmsh_session():
             gmsh.finalize()
 
 
-def _bone_radius(geometry: FingerGeometry, name: str, x: float) -> float:
-    seg = geometry.segment(name)
-    lf = frustum_length(geometry, name)
-    return seg.bone_radius_proximal_m + (seg.bone_radius_distal_m - seg.bone_radius_proximal_m) * x / lf
-
-
-def _skin_radius(geometry: FingerGeometry, name: str, x: float) -> float:
-    """External radius at local x on the frustum part (m)."""
-    seg = geometry.segment(name)
-    lf = frustum_length(geometry, name)
-    return seg.radius_proximal_m + (seg.radius_distal_m - seg.radius_proximal_m) * x / lf
-
-
 def _rounded_frustum(occ, lf: float, r0: float, r1: float, tip: bool) -> int:
     """OCC frustum along +x from 0 to lf, fused with a sphere of radius r1 at lf for a tip."""
     tag = occ.addCone(0, 0, 0, lf, 0, 0, r0, r1)
@@ -307,8 +295,8 @@ def _build_segment(gmsh, geometry: FingerGeometry, name: str) -> dict[int, str]:
     groups.append(f"soft_{name}")
     # bone core; HCT discs take its ends at the joints (the distal tip end has no joint)
     x_hi = lf if tip else lf - t
-    inputs.append((3, occ.addCone(t, 0, 0, x_hi - t, 0, 0, _bone_radius(geometry, name, t),
-                                  _bone_radius(geometry, name, x_hi))))
+    inputs.append((3, occ.addCone(t, 0, 0, x_hi - t, 0, 0, bone_radius(geometry, name, t),
+                                  bone_radius(geometry, name, x_hi))))
     groups.append("bone")
     inputs.append((3, occ.addCone(0, 0, 0, t, 0, 0, hct_radius(geometry, name, 0.0),
                                   hct_radius(geometry, name, t))))
@@ -486,7 +474,7 @@ def _segment_sets(geometry: FingerGeometry, name: str, local: _LocalMesh) -> dic
     skin = np.unique(skin_facets)
 
     half = geometry.segment(name).length_m / 2
-    target = np.array([half, _skin_radius(geometry, name, half), 0.0])
+    target = np.array([half, skin_radius(geometry, name, half), 0.0])
     dist = np.linalg.norm(p[skin] - target, axis=1)
     dorsal = skin[np.argmin(dist)]
     if dist.min() > 1e-7:

@@ -44,10 +44,11 @@ relative to the soft tissues" as the paper says. The compression is not limited 
 augmented-Lagrangian passes (they are off for a compliant layer,
 ``fe_core.nonlinear.StaticProblem.augment``: it is the covering's physics, not a constraint
 violation). ``penetration_tol`` (10 % of the thickness, 0.15 mm) is the range where a linear
-Winkler layer is a fair model; a state beyond it is flagged (``PreloadState.max_penetration_m``,
-``covering_compression_ok``; the pipeline logs it and writes it to summary.json). Measured on
-the coarse finger (vertex contact): 0.15 mm at 15 N, 0.24 mm at 30 N (16 %); an incompressible
-neo-Hookean layer would be ~20 % stiffer than the linear law there.
+Winkler layer is a fair model; a state beyond it is flagged (``PreloadState.max_penetration_m``
+against ``penetration_tol_m``; the pipeline logs it and writes both to summary.json as
+``covering_compression_m`` / ``covering_compression_limit_m``). Measured on the coarse finger
+(default wide HCT discs, vertex contact): 0.16 / 0.27 / 0.38 mm at 15 / 30 / 50 N; an
+incompressible neo-Hookean layer would be ~20 % stiffer than the linear law at 16 %.
 
 Grip force (definition)
 -----------------------

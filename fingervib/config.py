@@ -20,7 +20,7 @@ try:  # Python ≥ 3.11
 except ModuleNotFoundError:  # pragma: no cover
     import tomli as tomllib
 
-from fe_core.geometry import FingerGeometry, MeshSpec
+from fe_core.geometry import HCT_RADIUS_FRACTION_MAX, FingerGeometry, MeshSpec
 from fe_core.materials import LinearElastic, MooneyRivlin
 from fe_core.model import JointParams
 from lumped.params import PalmArmParams, ShakerParams
@@ -62,7 +62,7 @@ BOUNDS: dict[str, tuple[float, float]] = {
     "friction_coefficient": (0.0, 5.0),
     "mass_kg": (1e-4, 100.0),
     "link_half_angle_deg": (0.0, 90.0),
-    "hct_radius_fraction": (0.0, 0.8),  # fe_core.geometry.HCT_RADIUS_FRACTION_MAX
+    "hct_radius_fraction": (0.0, HCT_RADIUS_FRACTION_MAX),
     "moving_mass_kg": (1e-4, 100.0),
     "force_factor_N_per_A": (1e-3, 1e4),
     "coil_resistance_ohm": (1e-4, 1e4),
