@@ -523,14 +523,50 @@ def transmissibility_channels(sys, f_hz) -> np.ndarray:
     return np.moveaxis(G.reshape(len(iout), len(iin), f.size), -1, 0)
 
 
+def channel_responses(sys, f_hz, channels: Sequence[tuple[str, str]]) -> np.ndarray:
+    """Complex frequency response (n_freq, n_channels) of ``(input, output)`` channels of a
+    state-space ``sys``, from one eigendecomposition A = V Λ V⁻¹:
+    G(s) = C V (s − Λ)⁻¹ V⁻¹ B + D, O(n) per frequency and channel. python-control's own
+    evaluation solves an n×n system per frequency and channel: ~12 s for the default
+    preset's three Bode channels (~450 states, 400 frequencies), which made a rerun into a
+    new output directory exceed 10 s. The decomposition is checked against a direct solve at
+    three frequencies and not used when V is too ill-conditioned to reproduce it (1e-8)."""
+    f = np.atleast_1d(np.asarray(f_hz, float))
+    iin = [sys.input_labels.index(i) for i, _ in channels]
+    iout = [sys.output_labels.index(o) for _, o in channels]
+    A, B, C, D = (np.asarray(m) for m in (sys.A, sys.B, sys.C, sys.D))
+    s_ = 2j * np.pi * f
+    lam, V = np.linalg.eig(A)
+    try:
+        Bv = np.linalg.solve(V, B[:, iin])
+        Cv = C[iout] @ V
+        G = np.einsum("ck,fk,kc->fc", Cv, 1.0 / (s_[:, None] - lam[None, :]), Bv)
+        G += D[iout, iin][None, :]
+        n = A.shape[0]
+        for k in (0, f.size // 2, f.size - 1):   # spot check against the direct solve
+            X = np.linalg.solve(s_[k] * np.eye(n) - A, B[:, iin])
+            ref = np.einsum("ck,kc->c", C[iout], X) + D[iout, iin]
+            if np.max(np.abs(G[k] - ref)) > 1e-8 * max(np.max(np.abs(ref)), 1e-300):
+                raise np.linalg.LinAlgError("ill-conditioned eigenvectors")
+        return G
+    except np.linalg.LinAlgError:
+        return np.stack([np.array([sys[o, i](sk) for sk in s_]).ravel()
+                         for i, o in zip(iin, iout)], axis=1)
+
+
 def bode_png(sys, path, freqs_hz=None, channels: Sequence[tuple[str, str]] | None = None,
              title: str | None = None) -> Path:
     """``control.bode_plot`` (via ``lumped.plots.bode_png``) of handle acceleration → segment
     accelerations of an assembled system, saved as PNG. Default channels: each segment's
-    acceleration along y per handle acceleration along y."""
+    acceleration along y per handle acceleration along y. The responses are evaluated by
+    :func:`channel_responses` and handed to ``bode_plot`` as ``control.frd`` data."""
+    import control as ct
+
     from lumped.plots import bode_png as _bode
-    freqs_hz = np.geomspace(10.0, 5000.0, 400) if freqs_hz is None else freqs_hz
+    freqs_hz = np.geomspace(10.0, 5000.0, 400) if freqs_hz is None else np.asarray(freqs_hz)
     channels = channels or [("handle_acc_y", f"{s}_acc_y") for s in SEGMENTS]
-    subs = [sys[sys.output_labels.index(o), sys.input_labels.index(i)] for i, o in channels]
+    G = channel_responses(sys, freqs_hz, channels)
+    omega = 2 * np.pi * freqs_hz
+    subs = [ct.frd(G[:, c], omega) for c in range(len(channels))]
     return _bode(subs, path, freqs_hz, title=title or "FE finger ROM + palm/arm: handle → segment",
                  labels=[f"{o} / {i}" for i, o in channels])

@@ -24,8 +24,10 @@ def bode_png(systems: Sequence[ct.StateSpace] | ct.StateSpace, path, freqs_hz: n
     systems = [systems] if isinstance(systems, ct.LTI) else list(systems)
     omega = 2 * np.pi * np.asarray(freqs_hz, dtype=float)
     fig = plt.figure(figsize=(7, 6))
-    ct.bode_plot(systems, omega, Hz=True, dB=False, deg=True, label=labels, wrap_phase=True,
-                 title=title or "Bode plot")
+    # response data (control.frd) carries its own frequencies: passing omega too only warns
+    data = all(isinstance(s, ct.FrequencyResponseData) for s in systems)
+    ct.bode_plot(systems, *(() if data else (omega,)), Hz=True, dB=False, deg=True,
+                 label=labels, wrap_phase=True, title=title or "Bode plot")
     path = Path(path)
     fig.savefig(path, dpi=110)
     plt.close(fig)

@@ -153,6 +153,21 @@ def test_cosim_matches_monolithic_direct(fe, direct, fmu_path):
                       + np.abs(Tc - Tb))
 
 
+def test_channel_responses_equal_python_controls_evaluation():
+    """The eigendecomposition behind the Bode PNG against python-control's own evaluation of
+    the SISO channels (a random stable 60-state system), to 1e-10 of the largest value."""
+    import control as ct
+    rng = np.random.default_rng(7)
+    base = ct.rss(60, 3, 2, strictly_proper=True)
+    A = base.A - 0.05 * np.eye(60)            # keep every pole off the imaginary axis
+    sys = ct.ss(A, base.B, base.C, rng.normal(size=(3, 2)), inputs=["a", "b"],
+                outputs=["p", "q", "r"])
+    f = np.geomspace(1e-3, 10.0, 40)
+    G = sm.channel_responses(sys, f, [("a", "q"), ("b", "r"), ("b", "p")])
+    ref = np.stack([sys[o, i](2j * np.pi * f).ravel() for o, i in ((1, 0), (2, 1), (0, 1))], 1)
+    np.testing.assert_allclose(G, ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+
+
 def test_bode_png_written(fe, tmp_path):
     cfg, _, _, rom = fe
     p = sm.bode_png(sm.assembled_statespace(rom, cfg), tmp_path / "bode.png")
