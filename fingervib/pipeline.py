@@ -572,7 +572,7 @@ def _cosim_entries(config, fmu, sweeps, freqs_check, roms: dict, cache: StageCac
     from fingervib import system_model as sm
     out = {}
     for g, sw in sweeps.items():
-        key = stage_key("cosim_check", dataclasses.asdict(config), stack_key, float(g),
+        key = stage_key("cosim_check-2", dataclasses.asdict(config), stack_key, float(g),
                         [float(x) for x in palm_link_direction(roms[g])],
                         sw.freqs_Hz, list(freqs_check))
         hit = cache.load("cosim_check", key) if cache is not None and stack_key else None
@@ -587,14 +587,30 @@ def _cosim_entries(config, fmu, sweeps, freqs_check, roms: dict, cache: StageCac
         direct_T = {s: sw.T[s][idx] for s in SEGMENTS}
         res = sm.cosim_check(fmu, config, g, direct_T, f_chk,
                              link_direction=palm_link_direction(roms[g]))
+        # A relative error is ill-conditioned where |T| is tiny (the default preset's proximal
+        # curve at 900 Hz is 0.9 % of its peak: 6 % relative = 0.06 % of peak), so the check
+        # also reports it where |T| ≥ 2 % of the curve's peak (the tests' criterion) and the
+        # error as % of the peak (the ROM's own measure).
+        peaks = {s: float(np.max(sw.T[s])) for s in SEGMENTS}
+        sel = (f_chk >= 20.0) & (f_chk <= 1000.0)   # cosim_check's band
+        rel_big, pct_peak = {}, {}
+        for s in SEGMENTS:
+            tc, td = np.asarray(res["T_cosim"][s]), direct_T[s][sel]
+            big = td >= 0.02 * peaks[s]
+            rel = np.abs(tc - td) / td
+            rel_big[s] = round(float(rel[big].max()), 5) if big.any() else None
+            pct_peak[s] = round(float(100 * np.abs(tc - td).max() / peaks[s]), 4)
         out[g] = {"max_rel_error": {s: round(res[s], 5) for s in SEGMENTS},
+                  "max_rel_error_where_T_ge_2pct_of_peak": rel_big,
+                  "max_error_pct_of_peak": pct_peak,
                   "freqs_Hz": [float(f) for f in res["freqs_hz"]],
                   "converged": bool(np.all(res["converged"])),
                   "T_cosim": {s: [float(x) for x in res["T_cosim"][s]] for s in SEGMENTS},
-                  "T_direct": {s: [float(x) for x in direct_T[s]] for s in SEGMENTS},
+                  "T_direct": {s: [float(x) for x in direct_T[s][sel]] for s in SEGMENTS},
                   "wall_s": round(time.perf_counter() - t0, 2)}
-        log(f"co-sim {grip_label(g)} N vs direct: " + ", ".join(
-            f"{s} {100 * res[s]:.2f} %" for s in SEGMENTS))
+        log(f"co-sim {grip_label(g)} N vs direct (max relative where |T| ≥ 2 % of peak; "
+            "max error as % of peak): " + ", ".join(
+                f"{s} {100 * (rel_big[s] or 0):.2f} % ({pct_peak[s]:.3f} %)" for s in SEGMENTS))
         if cache is not None and stack_key:
             cache.store("cosim_check", key, {}, {"entry": out[g]})
     return out
@@ -669,8 +685,9 @@ def cli_run(config: Config, args) -> int:
     roms, stack = rom_stack_stage(config, args.preset, grips, cache, mesh)
     fmu = fmu_in_out(stack, out)
     log(f"FMU: {fmu}")
-    entries = _cosim_entries(config, fmu, {g: sweeps[g] for g in grips[:1]},
-                             np.asarray(COSIM_CHECK_FREQS_HZ), roms, cache, stack.stem)
+    # every grip level: the preloaded levels are different models (~10 s per level)
+    entries = _cosim_entries(config, fmu, sweeps, np.asarray(COSIM_CHECK_FREQS_HZ), roms, cache,
+                             stack.stem)
     _plot_cosim(out / "cosim_vs_direct.png", {g: sweeps[g] for g in entries}, entries)
     bode, stamp = out / "bode_assembled.png", out / "bode_assembled.png.stack"
     if not (bode.exists() and stamp.exists() and stamp.read_text() == stack.name):
