@@ -3,13 +3,13 @@
     OPENBLAS_NUM_THREADS=1 python tests/data/make_preload_states.py [--cache-dir DIR]
 
 Runs the pipeline's preload stage (``fingervib.pipeline.preload_stage``: one flexion ramp to
-15 N on the coarse preset, the embedded default configuration with the preload on),
+15, 30 and 50 N on the coarse preset, the embedded default configuration with the preload on),
 re-checks each state's equilibrium with ``fe_core.preload.equilibrium_check`` and copies it
 here as ``preload_<G>N.npz``. Needed when the coarse mesh (gmsh, ``fe_core.mesh``) or the
 preload's physics change; tests/fingervib/test_system_preloaded.py says so when it is.
-Measured here (2 cores, one other job): ~600 s. Only 15 N is shipped, because the tests that
-use it (co-simulation against the monolithic solve) cost minutes per level; the ramp reaches
-30 and 50 N too (``bench/bench_preload.py``, 1110 s to 50 N).
+Measured here (2 cores, one other job, session 6): 26 min; 15 / 30 / 50 N reached after
+971 / 1202 / 1550 s of ramp (three jobs on 2 cores), residuals 1.8e-5 / 6.0e-7 / 3.0e-7 N. A state whose physics did
+not change need not be committed again: only its wall-time field differs.
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ from fingervib import pipeline  # noqa: E402
 from fingervib.cache import StageCache  # noqa: E402
 from fingervib.config import config_from_dict  # noqa: E402
 
-GRIPS = (15.0,)
+GRIPS = (15.0, 30.0, 50.0)
 
 
 def main(argv=None) -> int:

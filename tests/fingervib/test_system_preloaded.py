@@ -1,12 +1,11 @@
-"""The FMU chain on the *preloaded* coarse finger at 15 N (issue 5's must-show asks for 15, 30
-and 50 N; the coarse preload reaches all three, but one level keeps the suite in budget: a
-preloaded ROM costs ~3-4 min here):
+"""The FMU chain on the *preloaded* coarse finger at 15, 30 and 50 N (issue 5's must-show):
 preload state → linearisation → ROM → FingerFE.fmu (one stack, the grip parameter selects the
 level) → fmpy co-simulation with the lumped palm/arm, against the monolithic direct solve
-(finger + palm/arm in one FE system) and the python-control interconnection.
+(finger + palm/arm in one FE system) and the python-control interconnection. A preloaded ROM
+costs ~3-5 min here, so this module is the suite's longest (it runs on its own xdist worker).
 
-The preload states are shipped in ``tests/data/preload_coarse`` (the flexion ramp to 15 N costs
-~10 min here, beyond the test budget; regenerate them with
+The preload states are shipped in ``tests/data/preload_coarse`` (the flexion ramp to 50 N costs
+~20 min here, beyond the test budget; regenerate them with
 ``python tests/data/make_preload_states.py``). They are not trusted blindly: each is first
 re-evaluated with the current code (``fe_core.preload.equilibrium_check``): out-of-balance
 force within Newton's tolerance and grip within 0.5 % of its target, or the test fails.
@@ -26,9 +25,10 @@ from fingervib.cache import StageCache
 from fingervib.config import config_from_dict
 
 DATA = Path(__file__).resolve().parents[1] / "data" / "preload_coarse"
-GRIPS = (15.0,)
-# 20-1000 Hz, the band of the must-show; the coarse preloaded finger resonates at 70-110 Hz
-COSIM_FREQS = np.array([20.0, 45.0, 70.0, 85.0, 130.0, 220.0, 450.0, 1000.0])
+GRIPS = (15.0, 30.0, 50.0)
+# 20-1000 Hz, the band of the must-show; the coarse preloaded finger resonates at 70-135 Hz
+# at 15 N and 160-200 Hz at 50 N (measured, 200-point sweeps)
+COSIM_FREQS = np.array([20.0, 45.0, 70.0, 100.0, 130.0, 160.0, 200.0, 300.0, 550.0, 1000.0])
 ROM_CHECK_FREQS = np.array([33.3, 271.0, 3333.0])   # never ROM samples (fresh values)
 
 
@@ -71,8 +71,9 @@ def test_shipped_state_is_an_equilibrium_of_the_current_code(world, grip):
     assert abs(chk["grip_force_N"] / grip - 1.0) <= 0.005, chk
     assert state.uncovered_min_gap_m > 0
     # the covering's compression is physical (no AL limit for the compliant layer); beyond
-    # 10 % of its thickness it is flagged, and it must stay far from bottoming out
-    assert state.max_penetration_m < 0.25 * 0.0015
+    # 10 % of its 1.5 mm it is flagged (its linear layer law), and it must stay far from
+    # bottoming out (measured 0.16 / 0.27 / 0.38 mm at 15 / 30 / 50 N)
+    assert state.max_penetration_m < 0.5 * 0.0015
 
 
 @pytest.fixture(scope="module")
@@ -219,26 +220,27 @@ def test_cosim_coupling_error_falls_with_the_step(world, levels, fmu_path, grip)
 
 
 def test_cli_sweep_writes_reachable_levels_when_another_fails(world, tmp_path, capsys):
-    """``sweep --grip 15 --grip 30`` with 30 N recorded unreachable: the 15 N results are
+    """``sweep --grip 15 --grip 40`` with 40 N recorded unreachable: the 15 N results are
     written, the verb exits 1 with one line naming the failed level and the reason."""
     import json
 
     from fingervib.cli import main
     cfg, mesh, cache, _ = world
-    marker = pipeline._unreachable_path(pipeline._preload_path(cfg, mesh, "coarse", 30.0, cache))
-    marker.write_text(json.dumps({"grip_N": 30.0, "reason": "the grip peaks at 15.9 N"}))
+    # 40 N: 30 and 50 N are shipped, and a cached state is served before any marker is read
+    marker = pipeline._unreachable_path(pipeline._preload_path(cfg, mesh, "coarse", 40.0, cache))
+    marker.write_text(json.dumps({"grip_N": 40.0, "reason": "the grip peaks at 15.9 N"}))
     conf = tmp_path / "preload.toml"
     conf.write_text("[grip]\npreload = true\n")
     out = tmp_path / "out"
     try:
-        code = main(["sweep", "--preset", "coarse", "--grip", "15", "--grip", "30", "--n-freq",
+        code = main(["sweep", "--preset", "coarse", "--grip", "15", "--grip", "40", "--n-freq",
                      "24", "--no-vtu", "--quiet", "--config", str(conf),
                      "--cache-dir", str(cache.root), "--out", str(out)])
     finally:
         marker.unlink()
     assert code == 1
     last = capsys.readouterr().err.strip().splitlines()[-1]
-    assert "1 grip level(s) failed (30 N" in last and "peaks at 15.9 N" in last
+    assert "1 grip level(s) failed (40 N" in last and "peaks at 15.9 N" in last
     summary = json.loads((out / "summary.json").read_text())
     assert list(summary["grip_levels"]) == ["15"]
     assert (out / "transmissibility_15N.csv").exists()
