@@ -1,0 +1,87 @@
+"""Grip trends of the preloaded finger against the paper's: resonance, peak T and every local
+maximum of each segment's eq. 7 transmissibility, per stored preload state.
+
+    OPENBLAS_NUM_THREADS=1 python bench/grip_trends.py                       # shipped coarse states
+    python bench/grip_trends.py --config middle_beta.toml                    # + a config overlay
+    python bench/grip_trends.py --states DIR --preset default                # states of another preset
+
+The states (``preload_<G>N.npz``, default ``tests/data/preload_coarse``) are linearised with the
+config's materials, joints, palm/arm and contact (``--config`` lays a TOML over the embedded
+default, e.g. ``[materials.soft_middle]`` / ``rayleigh = { alpha_per_s = 0.0, beta_s = 0.012 }``)
+and swept on ``--n-freq`` log-spaced frequencies 10–5000 Hz (excitation (1, 1, 1)). Listing every
+maximum shows when a curve's global peak hops between modes, which a single "resonance" hides.
+
+Measured (session 6, coarse, 150 frequencies, ~110 s per state):
+
+    Table 1      15 N  distal  99 Hz/2.05  middle 133/3.05  proximal  70/2.28 (99 Hz: 2.12)
+                 30 N  distal 127 Hz/2.09  middle 144/5.78  proximal  94/2.31 (95 Hz: 2.30)
+                 50 N  distal 198 Hz/2.16  middle 159/7.32  proximal 193/4.62 (99 Hz: 2.51)
+    middle β 0.012 s (the distal's)
+                 15 N  distal 102 Hz/1.84  middle 105/1.50  proximal  70/2.17
+                 30 N  distal 138 Hz/1.98  middle 141/1.86  proximal 203/2.26
+                 50 N  distal 176 Hz/2.08  middle 171/2.23  proximal 187/4.32
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from fe_core.harmonic import resonance_and_peak, solve_harmonic, transmissibility  # noqa: E402
+from fe_core.linearise import linearise  # noqa: E402
+from fe_core.preload import PreloadState  # noqa: E402
+from fingervib import pipeline  # noqa: E402
+from fingervib.config import load_config  # noqa: E402
+
+SEGMENTS = ("distal", "middle", "proximal")
+
+
+def local_maxima(f: np.ndarray, T: np.ndarray, f_max: float = 2000.0) -> list[tuple[float, float]]:
+    """(frequency, |T|) of every interior local maximum below ``f_max``."""
+    i = np.where((T[1:-1] > T[:-2]) & (T[1:-1] > T[2:]))[0] + 1
+    return [(float(f[k]), float(T[k])) for k in i if f[k] < f_max]
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--states", type=Path, default=ROOT / "tests" / "data" / "preload_coarse")
+    ap.add_argument("--preset", default="coarse")
+    ap.add_argument("--config", default=None, help="TOML laid over the embedded default")
+    ap.add_argument("--n-freq", type=int, default=150)
+    ap.add_argument("--cache", default=".cache/grip_trends")
+    args = ap.parse_args(argv)
+    cfg = load_config(args.config)
+    mesh = pipeline.mesh_stage(cfg, args.preset, args.cache)
+    f = np.geomspace(10.0, 5000.0, args.n_freq)
+    paths = sorted(args.states.glob("preload_*N.npz"),
+                   key=lambda p: float(p.stem.split("_")[-1][:-1]))
+    if not paths:
+        print(f"no preload_<G>N.npz in {args.states}")
+        return 1
+    print(f"config {args.config or '(embedded default)'}, preset {args.preset}, "
+          f"{args.n_freq} frequencies")
+    for path in paths:
+        st = PreloadState.load(path)
+        if st.mesh_hash != mesh.content_hash():
+            print(f"{path.name}: computed on another mesh ({st.mesh_hash[:12]}), skipped")
+            continue
+        t0 = time.perf_counter()
+        fr = solve_harmonic(linearise(st, mesh, *pipeline._fe_params(cfg)), f, progress=False)
+        print(f"{st.grip_force_N:5.1f} N ({time.perf_counter() - t0:.0f} s)")
+        for s in SEGMENTS:
+            T = transmissibility(fr.point(s), np.ones(3))
+            res, peak = resonance_and_peak(f, T)
+            maxima = " ".join(f"{a:.0f}:{b:.2f}" for a, b in local_maxima(f, T))
+            print(f"    {s:8s} {res:6.0f} Hz / {peak:5.2f}   T(10 Hz) {T[0]:.2f}   "
+                  f"maxima (Hz:|T|) {maxima}", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
