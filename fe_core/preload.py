@@ -502,8 +502,10 @@ class _PressureCondensation:
 def make_linear_solver(backend: str = "auto", pressure_blocks: np.ndarray | None = None):
     """A ``linear_solver(K, b)`` for ``fe_core.nonlinear`` on ``fe_core.solvers.factorize``.
 
-    PARDISO (complex LDLᵀ when the tangent is symmetric, i.e. no slipping node; LU otherwise)
-    with up to three steps of iterative refinement on the full system. ``pressure_blocks``
+    PARDISO in real arithmetic (LDLᵀ when the tangent is symmetric, i.e. no slipping node; LU
+    otherwise; measured on the coarse ramp to ψ 0.03 rad: 81 s → 40 s against the complex
+    factors used before, PARDISO's share 48.6 s → 11.3 s, the same 32 Newton iterations and
+    grip) with up to three steps of iterative refinement on the full system. ``pressure_blocks``
     (element-local pressure unknowns, ``_PressureCondensation``) are condensed out before the
     factorisation. A non-finite solve or one with a backward error above 1e-9 is reported as
     ``LinAlgError`` so the load step is cut back.
@@ -515,7 +517,7 @@ def make_linear_solver(backend: str = "auto", pressure_blocks: np.ndarray | None
         sym = is_symmetric(A, 1e-10)
         try:
             f = factorize(A, name, symmetric=sym if name == "pardiso" else None,
-                          previous=memo["fact"])
+                          previous=memo["fact"], real_arithmetic=name == "pardiso")
         except Exception as exc:  # PardisoError, RuntimeError (singular SuperLU)
             memo["fact"] = None
             raise np.linalg.LinAlgError(f"factorisation failed: {exc}") from exc

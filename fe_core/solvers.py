@@ -139,7 +139,7 @@ class _PardisoHandle:
         ip[0] = 1  # user-supplied iparm
         ip[1] = 2  # METIS nested-dissection ordering
         ip[7] = 0  # automatic: two refinement steps if pivots were perturbed
-        ip[9] = 8 if mtype == 6 else 13  # pivot perturbation 1e-8 / 1e-13
+        ip[9] = 8 if mtype in (6, -2) else 13  # pivot perturbation 1e-8 / 1e-13
         # scaling + weighted matching: MKL's recommendation for (complex) symmetric indefinite
         # matrices, which K + iωC − ω²M is above the first resonance; default for unsymmetric.
         ip[10] = 1
@@ -190,16 +190,17 @@ class _PardisoHandle:
             pass
 
 
-def _pardiso_operand(A, symmetric: bool) -> sp.csr_matrix:
-    """CSR operand for PARDISO: complex128, sorted, the upper triangle (with every diagonal
-    entry stored, zero or not, as PARDISO requires) when symmetric."""
-    A = _canonical_csr(A).astype(np.complex128)
+def _pardiso_operand(A, symmetric: bool, dtype=np.complex128) -> sp.csr_matrix:
+    """CSR operand for PARDISO: ``dtype`` (complex128, or float64 for the real matrix types),
+    sorted, the upper triangle (with every diagonal entry stored, zero or not, as PARDISO
+    requires) when symmetric."""
+    A = _canonical_csr(A).astype(dtype)
     if not symmetric:
         return A
     U = sp.triu(A, format="coo")
     n = A.shape[0]
     # explicit zero diagonal entries survive COO → CSR (duplicates are summed, zeros kept)
-    U = sp.coo_matrix((np.concatenate([U.data, np.zeros(n, complex)]),
+    U = sp.coo_matrix((np.concatenate([U.data, np.zeros(n, dtype)]),
                        (np.concatenate([U.row, np.arange(n)]), np.concatenate([U.col, np.arange(n)]))),
                       shape=A.shape).tocsr()
     U.sum_duplicates()
@@ -207,18 +208,27 @@ def _pardiso_operand(A, symmetric: bool) -> sp.csr_matrix:
 
 
 class PardisoFactorization:
-    """LU/LDLᵀ factors of a complex sparse matrix held by MKL PARDISO."""
+    """LU/LDLᵀ factors of a sparse matrix held by MKL PARDISO: complex arithmetic (matrix types
+    6 / 13), or with ``real_arithmetic`` real (−2 symmetric indefinite / 11 unsymmetric) for a
+    real matrix. Why the real types: the static preload's tangent is real, and factoring it as
+    complex costs ~4× the flops (measured on the coarse preload: PARDISO was 60 % of the ramp's
+    time)."""
 
     backend = "pardiso"
 
-    def __init__(self, A, symmetric: bool | None = None, previous: "PardisoFactorization | None" = None):
+    def __init__(self, A, symmetric: bool | None = None, previous: "PardisoFactorization | None" = None,
+                 real_arithmetic: bool = False):
         if _mkl_pardiso() is None:
             raise ImportError("MKL PARDISO (mkl_rt via pypardiso) is not available")
         if symmetric is None:
             symmetric = is_symmetric(A)
         self.symmetric = bool(symmetric)
-        U = _pardiso_operand(A, self.symmetric)
-        mtype = 6 if self.symmetric else 13
+        if real_arithmetic and np.iscomplexobj(A.data) and np.any(A.data.imag):
+            raise ValueError("real_arithmetic needs a real matrix; this one has imaginary parts")
+        self.real = bool(real_arithmetic)
+        U = _pardiso_operand(A, self.symmetric, np.float64 if self.real else np.complex128)
+        mtype = ((-2 if self.symmetric else 11) if self.real
+                 else (6 if self.symmetric else 13))
         reuse = (previous is not None and isinstance(previous, PardisoFactorization)
                  and previous._h is not None and previous._h.alive and previous._h.mtype == mtype
                  and previous._h.n == U.shape[0]
@@ -248,8 +258,16 @@ class PardisoFactorization:
             raise RuntimeError("this factorisation was consumed by a later factorize(previous=...)")
         B = np.asarray(B)
         vec = B.ndim == 1
-        Bf = np.asfortranarray(B.reshape(self.n, -1).astype(np.complex128))
-        X = self._h.call(33, Bf, nrhs=Bf.shape[1])
+        B2 = B.reshape(self.n, -1)
+        if self.real:   # real factors: a complex right-hand side is solved as Re and Im columns
+            cplx = np.iscomplexobj(B2)
+            Bf = np.asfortranarray(np.hstack([B2.real, B2.imag]) if cplx else B2, dtype=np.float64)
+            X = self._h.call(33, Bf, nrhs=Bf.shape[1])
+            k = B2.shape[1]
+            X = X[:, :k] + 1j * X[:, k:] if cplx else X
+        else:
+            Bf = np.asfortranarray(B2.astype(np.complex128))
+            X = self._h.call(33, Bf, nrhs=Bf.shape[1])
         X = np.ascontiguousarray(X)
         return X[:, 0] if vec else X
 
@@ -325,12 +343,16 @@ def resolve_backend(backend: str = "auto") -> str:
     return backend
 
 
-def factorize(A, backend: str = "auto", *, symmetric: bool | None = None, previous=None):
+def factorize(A, backend: str = "auto", *, symmetric: bool | None = None, previous=None,
+              real_arithmetic: bool = False):
     """Factorise the square sparse matrix A (real or complex) for repeated solves.
 
     ``symmetric`` (PARDISO only): use the complex-symmetric LDLᵀ (True), the unsymmetric LU
     (False) or detect A = Aᵀ (None). ``previous``: an earlier factorisation from the same
     backend whose symbolic analysis may be reused if the pattern is unchanged (it is consumed).
+    ``real_arithmetic`` (PARDISO only): factor a real A in real arithmetic (its solves return
+    real arrays for real B). Off by default: the harmonic and ROM paths keep their complex
+    factors, whose results the adaptive ROM sampling was measured with.
     Returns an object with ``solve(B)`` for B of shape (n,) or (n, k) and a ``backend`` name.
     """
     A = sp.csr_matrix(A)
@@ -338,7 +360,8 @@ def factorize(A, backend: str = "auto", *, symmetric: bool | None = None, previo
         raise ValueError(f"matrix must be square, got {A.shape}")
     name = resolve_backend(backend)
     if name == "pardiso":
-        return PardisoFactorization(A, symmetric=symmetric, previous=previous)
+        return PardisoFactorization(A, symmetric=symmetric, previous=previous,
+                                    real_arithmetic=real_arithmetic)
     if name == "pardiso-block":
         return PardisoBlockFactorization(A)
     return SuperLUFactorization(A)

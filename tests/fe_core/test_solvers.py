@@ -55,6 +55,29 @@ def test_pardiso_unsymmetric_and_analysis_reuse(fe_system):
     assert rel(S.solve(Zu, B, "superlu"), fu.solve(B)) < 1e-10
 
 
+@pytest.mark.skipif(not S.pardiso_available(), reason="MKL PARDISO not installed")
+@pytest.mark.parametrize("symmetric", [True, False])
+def test_pardiso_real_arithmetic_equals_the_dense_solve(fe_system, symmetric):
+    """The real matrix types (−2 / 11) of a real indefinite matrix (K − ω²M above its first
+    resonances; a superdiagonal added for the unsymmetric case): real and complex right-hand
+    sides against the dense solve to 1e-10, analysis reuse, and a complex matrix refused."""
+    Z, B, _ = fe_system
+    Kr = sp.csr_matrix(Z.real)
+    if not symmetric:
+        Kr = (Kr + sp.diags(np.full(Kr.shape[0] - 1, 0.1 * abs(Kr.diagonal()).mean()), 1)).tocsr()
+    dense = Kr.toarray()
+    f = S.factorize(Kr, "pardiso", symmetric=symmetric, real_arithmetic=True)
+    assert f.real and f.symmetric == symmetric
+    x = f.solve(B[:, 0].real)
+    assert x.dtype == np.float64
+    assert rel(x, np.linalg.solve(dense, B[:, 0].real)) < 1e-10
+    assert rel(f.solve(B), np.linalg.solve(dense, B)) < 1e-10       # complex RHS: Re and Im
+    f2 = S.factorize(3.0 * Kr, "pardiso", symmetric=symmetric, real_arithmetic=True, previous=f)
+    assert f2.reused_analysis and rel(f2.solve(B), np.linalg.solve(dense, B) / 3) < 1e-10
+    with pytest.raises(ValueError, match="real_arithmetic needs a real matrix"):
+        S.factorize(Z, "pardiso", real_arithmetic=True)
+
+
 def test_common_pattern_reconstructs_each_matrix():
     a = sp.random(30, 30, density=0.1, random_state=2, format="csr")
     b = sp.random(30, 30, density=0.1, random_state=3, format="csr") * 1j
