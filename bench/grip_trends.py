@@ -33,13 +33,12 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from fe_core.geometry import SEGMENTS  # noqa: E402
 from fe_core.harmonic import resonance_and_peak, solve_harmonic, transmissibility  # noqa: E402
 from fe_core.linearise import linearise  # noqa: E402
 from fe_core.preload import PreloadState  # noqa: E402
 from fingervib import pipeline  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
-
-SEGMENTS = ("distal", "middle", "proximal")
 
 
 def local_maxima(f: np.ndarray, T: np.ndarray, f_max: float = 2000.0) -> list[tuple[float, float]]:

@@ -592,7 +592,7 @@ def _cosim_entries(config, fmu, sweeps, freqs_check, roms: dict, cache: StageCac
         # also reports it where |T| ≥ 2 % of the curve's peak (the tests' criterion) and the
         # error as % of the peak (the ROM's own measure).
         peaks = {s: float(np.max(sw.T[s])) for s in SEGMENTS}
-        sel = (f_chk >= 20.0) & (f_chk <= 1000.0)   # cosim_check's band
+        sel = np.isin(f_chk, res["freqs_hz"])   # the frequencies inside cosim_check's band
         rel_big, pct_peak = {}, {}
         for s in SEGMENTS:
             tc, td = np.asarray(res["T_cosim"][s]), direct_T[s][sel]
@@ -610,7 +610,8 @@ def _cosim_entries(config, fmu, sweeps, freqs_check, roms: dict, cache: StageCac
                   "wall_s": round(time.perf_counter() - t0, 2)}
         log(f"co-sim {grip_label(g)} N vs direct (max relative where |T| ≥ 2 % of peak; "
             "max error as % of peak): " + ", ".join(
-                f"{s} {100 * (rel_big[s] or 0):.2f} % ({pct_peak[s]:.3f} %)" for s in SEGMENTS))
+                (f"{s} {100 * rel_big[s]:.2f} %" if rel_big[s] is not None else f"{s} n/a")
+                + f" ({pct_peak[s]:.3f} %)" for s in SEGMENTS))
         if cache is not None and stack_key:
             cache.store("cosim_check", key, {}, {"entry": out[g]})
     return out

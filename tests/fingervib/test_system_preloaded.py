@@ -61,7 +61,7 @@ def world(tmp_path_factory):
 
 @pytest.mark.parametrize("grip", GRIPS)
 def test_shipped_state_is_an_equilibrium_of_the_current_code(world, grip):
-    _, _, _, checks = world
+    cfg, _, _, checks = world
     state, chk = checks[grip]
     # Newton's acceptance (fe_core.preload._default_newton): converged at atol 2e-5 N + rtol
     # 1e-6 of the force scale, or a stagnated best iterate at ≤ 1e-4 of the force scale
@@ -73,7 +73,7 @@ def test_shipped_state_is_an_equilibrium_of_the_current_code(world, grip):
     # the covering's compression is physical (no AL limit for the compliant layer); beyond
     # 10 % of its 1.5 mm it is flagged (its linear layer law), and it must stay far from
     # bottoming out (measured 0.16 / 0.27 / 0.38 mm at 15 / 30 / 50 N)
-    assert state.max_penetration_m < 0.5 * 0.0015
+    assert state.max_penetration_m < 0.5 * cfg.geometry.covering_thickness_m
 
 
 @pytest.fixture(scope="module")
