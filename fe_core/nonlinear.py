@@ -80,6 +80,17 @@ class NewtonOptions:
     # iterate is accepted (status 'stagnated' in the record, its residual kept).
     stagnation_rtol: float | None = None
     stagnation_iterations: int = 6
+    # Residual line search (off: full Newton steps, halved only on element inversion). On:
+    # a correction that does not decrease |R| by the Armijo factor (1 − 1e-4 α) is shortened
+    # to the minimiser of the quadratic through |R(0)|², its slope −2|R(0)|² (exact for the
+    # Newton direction of an exact tangent) and |R(α)|², clipped to [0.1 α, 0.5 α], at most
+    # ``line_search_backtracks`` times (residuals only; the tangent once at the accepted α);
+    # if none decreases |R| the shortest is taken. Why: a lightly loaded finger whose pad
+    # slides has a near-singular tangent (slipping nodes carry no tangential stiffness), the
+    # Newton step swings the distal phalanx by ±0.003 rad across the 20 µm friction
+    # regularisation and full steps cycle (measured on the default preset at 1.1–1.8 N).
+    line_search: bool = False
+    line_search_backtracks: int = 4
 
 
 @dataclass(frozen=True)
@@ -218,7 +229,7 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         alpha = 1.0
         for _ in range(opts.max_backtracks + 1):
             try:
-                R, K = _eval(problem, u + alpha * du, load_factor)
+                R_new, K_new = _eval(problem, u + alpha * du, load_factor)
                 break
             except ElementInversionError as exc:
                 last_exc = exc
@@ -226,11 +237,46 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         else:
             rec["iterations"] = it + 1
             raise StepFailure(f"element inversion: {last_exc}", rec) from last_exc
+        if opts.line_search:
+            alpha, R_new, K_new = _residual_line_search(problem, u, du, load_factor, rn, alpha,
+                                                        R_new, K_new, opts)
+        R, K = R_new, K_new
         rec["line_search"].append(alpha)
         u = u + alpha * du
     rec["iterations"] = opts.max_iter
     raise StepFailure(f"no convergence in {opts.max_iter} iterations "
                       f"(|R| = {rec['residual_norms'][-1]:.3g}, tol {tol:.3g})", rec)
+
+
+def _residual_line_search(problem, u, du, load_factor, r0, alpha, R_a, K_a, opts):
+    """Backtracking on φ(α) = |R(u + α du)|² (``NewtonOptions.line_search``), starting from
+    the trial α whose residual and tangent (R_a, K_a) are given. Returns (α, R, K) at the
+    accepted α (the tangent is assembled once, there)."""
+    phi0 = r0 * r0
+    trials = [(float(np.linalg.norm(R_a)), alpha, R_a, K_a)]
+    for _ in range(opts.line_search_backtracks):
+        ra, a, _, _ = trials[-1]
+        if ra <= (1.0 - 1e-4 * a) * r0:
+            break
+        # minimiser of the quadratic through φ(0), φ'(0) = −2 φ(0) and φ(a)
+        denom = ra * ra - phi0 + 2.0 * phi0 * a
+        a_new = phi0 * a * a / denom if denom > 0 else 0.5 * a
+        a_new = float(np.clip(a_new, 0.1 * a, 0.5 * a))
+        try:
+            R_t = problem.residual(u + a_new * du, load_factor)
+        except ElementInversionError:
+            trials.append((np.inf, a_new, None, None))
+            continue
+        trials.append((float(np.linalg.norm(R_t)), a_new, R_t, None))
+    k = len(trials) - 1
+    if not trials[k][0] <= (1.0 - 1e-4 * trials[k][1]) * r0:   # none decreased |R|: the best
+        k = min(range(len(trials)), key=lambda i: trials[i][0])
+    _, a, R_a, K_a = trials[k]
+    # re-evaluated unless it was the last evaluation: the problem keeps per-evaluation state
+    # (the contact state of the iterate) that must be the accepted one's
+    if K_a is None or k != len(trials) - 1:
+        R_a, K_a = _eval(problem, u + a * du, load_factor)
+    return a, R_a, K_a
 
 
 def tangent_predictor(problem, u: np.ndarray, lf_old: float, lf_new: float,

@@ -189,6 +189,52 @@ def test_stagnation_accepts_the_best_iterate_only_below_its_tolerance():
         newton_solve(prob, np.zeros(1), 1.0, too_tight)
 
 
+class _SlidingPad:
+    """A soft spring k u and regularised Coulomb friction F u/√(u² + δ²) against a load f:
+    the finger's sliding pad in one unknown. Away from |u| ≲ δ the tangent is ~k, so a full
+    Newton step jumps across the friction sigmoid, and back (measured: cycles at |R| = 2)."""
+    k, F, delta, f = 1e-3, 1.0, 1e-2, 0.5
+
+    def residual(self, u, lf):
+        x = u[0]
+        return np.array([self.k * x + self.F * x / np.hypot(x, self.delta) - lf * self.f])
+
+    def tangent(self, u, lf):
+        x = u[0]
+        return sp.csr_matrix([[self.k + self.F * self.delta ** 2 / np.hypot(x, self.delta) ** 3]])
+
+    def force_scale(self, u, lf):
+        return 1.0
+
+
+@pytest.mark.parametrize("u0", [0.05, -0.05, 1.0])
+def test_line_search_converges_where_full_newton_cycles(u0):
+    from fe_core.nonlinear import StepFailure
+    prob = _SlidingPad()
+    # the exact root: k x + F x/√(x² + δ²) = f, solved by bisection (independent of Newton)
+    lo, hi = 0.0, 1.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if prob.residual(np.array([mid]), 1.0)[0] < 0 else (lo, mid)
+    full = NewtonOptions(rtol=1e-12, atol=1e-12, max_iter=25)
+    with pytest.raises(StepFailure, match="no convergence"):
+        newton_solve(prob, np.array([u0]), 1.0, full)
+    u, rec = newton_solve(prob, np.array([u0]), 1.0,
+                          NewtonOptions(rtol=1e-12, atol=1e-12, max_iter=25, line_search=True))
+    assert u[0] == pytest.approx(lo, abs=1e-12)
+    assert min(rec["line_search"]) < 1.0 and rec["line_search"][-1] == 1.0  # full steps at the end
+    r = rec["residual_norms"]
+    assert all(b < a for a, b in zip(r, r[1:]))       # |R| decreases at every iterate
+
+
+def test_line_search_keeps_full_steps_on_a_smooth_problem():
+    prob = _SofteningSpring()
+    u, rec = newton_solve(prob, np.zeros(1), 0.5, NewtonOptions(atol=1e-14, line_search=True))
+    u_full, rec_full = newton_solve(prob, np.zeros(1), 0.5, NewtonOptions(atol=1e-14))
+    assert rec["line_search"] == [1.0] * len(rec["line_search"])
+    np.testing.assert_array_equal(u, u_full)
+
+
 def test_constraint_map_ties_and_roundtrip():
     T, cols = constraint_map(6, fixed=[0], ties=[[2, 4]])
     assert T.shape == (6, 4) and cols == [3]
