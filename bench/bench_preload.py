@@ -46,9 +46,13 @@ def main(argv=None) -> int:
                     help="skin contact nodes (config contact.nodes); the config's by default")
     ap.add_argument("--cache", default=".cache/bench_preload")
     ap.add_argument("--out", default=".cache/bench_preload")
+    ap.add_argument("--newton-log", action="store_true",
+                    help="log every Newton iteration (|R|, energy norm, line-search α)")
     args = ap.parse_args(argv)
     import logging
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.basicConfig(level=logging.INFO, format="%(relativeCreated)8.0f ms %(message)s")
+    if args.newton_log:
+        logging.getLogger("fe_core.nonlinear").setLevel(logging.DEBUG)
 
     cfg = load_config(args.config)
     mesh = cached_mesh(cfg.geometry, MESH_PRESETS[args.preset], args.cache)

@@ -89,7 +89,12 @@ class NewtonOptions:
     # slides has a near-singular tangent (slipping nodes carry no tangential stiffness), the
     # Newton step swings the distal phalanx by ±0.003 rad across the 20 µm friction
     # regularisation and full steps cycle (measured on the default preset at 1.1–1.8 N).
+    # ``line_search_after``: the first iteration whose correction is line-searched. Why not 0:
+    # Newton's first iterates through a contact change are often non-monotone and then
+    # converge fast; Armijo from the start damped the default preset's first touch-down step
+    # to α = 0.1 for 10+ iterations (full steps: 6 iterations).
     line_search: bool = False
+    line_search_after: int = 0
     line_search_backtracks: int = 4
 
 
@@ -237,7 +242,7 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         else:
             rec["iterations"] = it + 1
             raise StepFailure(f"element inversion: {last_exc}", rec) from last_exc
-        if opts.line_search:
+        if opts.line_search and it >= opts.line_search_after:
             alpha, R_new, K_new = _residual_line_search(problem, u, du, load_factor, rn, alpha,
                                                         R_new, K_new, opts)
         R, K = R_new, K_new
