@@ -89,10 +89,14 @@ class NewtonOptions:
     # slides has a near-singular tangent (slipping nodes carry no tangential stiffness), the
     # Newton step swings the distal phalanx by ±0.003 rad across the 20 µm friction
     # regularisation and full steps cycle (measured on the default preset at 1.1–1.8 N).
-    # ``line_search_after``: the first iteration whose correction is line-searched. Why not 0:
-    # Newton's first iterates through a contact change are often non-monotone and then
-    # converge fast; Armijo from the start damped the default preset's first touch-down step
-    # to α = 0.1 for 10+ iterations (full steps: 6 iterations).
+    # ``line_search_after``: the line search starts once the best |R| of the solve has not
+    # improved for this many iterations (0: from the first iteration), and stays on. Why not
+    # always: Newton through a contact change is often non-monotone and still converges
+    # (measured on the default preset's touch-down: |R| 0.22, 21.6, 0.085, 4.9, 0.041, 1.8,
+    # 4e-4: a new best every second iterate). Armijo from the first iteration damped such a
+    # step to α = 0.1 for 10+ iterations, and from the 6th iteration it crept at α = 0.1 from
+    # |R| 4e-4 for 17 iterations; a cycle makes no new best (ψ 0.1: best 0.19 N, then 10
+    # iterates at 0.3–1.5 N).
     line_search: bool = False
     line_search_after: int = 0
     line_search_backtracks: int = 4
@@ -182,6 +186,7 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         raise StepFailure(f"element inversion at the step start: {exc}", rec) from exc
     rec.setdefault("line_search", [])
     best = (np.inf, None, -1)          # (|R|, u, iteration) for stagnation acceptance
+    searching = False                  # the residual line search is on (NewtonOptions)
 
     def stagnated(it, final):
         if opts.stagnation_rtol is None or best[1] is None:
@@ -242,7 +247,9 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         else:
             rec["iterations"] = it + 1
             raise StepFailure(f"element inversion: {last_exc}", rec) from last_exc
-        if opts.line_search and it >= opts.line_search_after:
+        searching = searching or (opts.line_search
+                                  and it - best[2] >= opts.line_search_after)
+        if searching:
             alpha, R_new, K_new = _residual_line_search(problem, u, du, load_factor, rn, alpha,
                                                         R_new, K_new, opts)
         R, K = R_new, K_new

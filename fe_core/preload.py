@@ -183,17 +183,17 @@ def _default_newton() -> NewtonOptions:
     #   as strict: no step before 30 N stagnates); the accepted residuals were 3e-5…7e-3 N.
     # The price: on the small test mesh an accepted step at 1.1 N leads where the ramp cannot
     # advance, so tests/fe_core/test_preload.py's root search runs strict (2 N in ~400 s).
-    # Residual line search (NewtonOptions.line_search) from the 6th iteration: measured on the
-    # default preset, full steps cycled at |R| 0.2–2.5 N from ψ 0.071 rad (1.1 N) on: the
-    # distal pad slides, the DIP swings ±0.003 rad per iterate across the friction
-    # regularisation; from such a cycling iterate the line search converged in 16 iterations
-    # (α down to 0.1, quadratic in the last five). From the first iteration it damped the
-    # ordinary touch-down steps (α = 0.1 for 10+ iterations where full steps take 6).
+    # Residual line search (NewtonOptions.line_search) once the best |R| has not improved for
+    # 3 iterations: measured on the default preset, full steps cycled at |R| 0.2–2.5 N from
+    # ψ 0.071 rad (1.1 N) on: the distal pad slides, the DIP swings ±0.003 rad per iterate
+    # across the friction regularisation; from such a cycling iterate the line search
+    # converged in 16 iterations (α down to 0.1, quadratic in the last five). Always on, it
+    # damped ordinary non-monotone touch-down steps to α = 0.1 (NewtonOptions).
     return NewtonOptions(rtol=1e-6, atol=2e-5, energy_rtol=1e-9, initial_step=0.05,
                          max_step=0.2, max_iter=25,
                          min_step=1e-4, tangent_predictor=True, secant_predictor=True,
                          easy_iterations=10, stagnation_rtol=1e-4, stagnation_iterations=6,
-                         line_search=True, line_search_after=6)
+                         line_search=True, line_search_after=3)
 
 
 @dataclass(frozen=True)

@@ -208,7 +208,8 @@ class _SlidingPad:
 
 
 @pytest.mark.parametrize("u0", [0.05, -0.05, 1.0])
-def test_line_search_converges_where_full_newton_cycles(u0):
+@pytest.mark.parametrize("after", [0, 3])
+def test_line_search_converges_where_full_newton_cycles(u0, after):
     from fe_core.nonlinear import StepFailure
     prob = _SlidingPad()
     # the exact root: k x + F x/√(x² + δ²) = f, solved by bisection (independent of Newton)
@@ -219,12 +220,21 @@ def test_line_search_converges_where_full_newton_cycles(u0):
     full = NewtonOptions(rtol=1e-12, atol=1e-12, max_iter=25)
     with pytest.raises(StepFailure, match="no convergence"):
         newton_solve(prob, np.array([u0]), 1.0, full)
+    # after 3 cycling full steps the iterate sits on the flat branch (|R| ≈ 2, tangent ≈ k),
+    # where the search creeps ~1 % per iteration until it reaches the sigmoid (measured: 29–30
+    # iterations against 7–17 when it searches from the start)
     u, rec = newton_solve(prob, np.array([u0]), 1.0,
-                          NewtonOptions(rtol=1e-12, atol=1e-12, max_iter=25, line_search=True))
+                          NewtonOptions(rtol=1e-12, atol=1e-12, max_iter=25 if after == 0 else 40,
+                                        line_search=True, line_search_after=after))
     assert u[0] == pytest.approx(lo, abs=1e-12)
     assert min(rec["line_search"]) < 1.0 and rec["line_search"][-1] == 1.0  # full steps at the end
     r = rec["residual_norms"]
-    assert all(b < a for a, b in zip(r, r[1:]))       # |R| decreases at every iterate
+    # the search starts once the best |R| has not improved for `after` iterations (the cycle
+    # makes no new best), and from then on |R| decreases at every iterate
+    best_it = [int(np.argmin(r[:k + 1])) for k in range(len(r))]
+    start = next(k for k in range(len(r)) if k - best_it[k] >= after)
+    assert rec["line_search"][:start] == [1.0] * start
+    assert all(b < a for a, b in zip(r[start:], r[start + 1:]))
 
 
 def test_line_search_keeps_full_steps_on_a_smooth_problem():
