@@ -98,6 +98,12 @@ def main(argv=None) -> int:
         preload_to_grips(setup, args.grips, on_level=level, grip_range=tuple(args.grip_range))
     except GripPreloadError as exc:
         print(f"FAILED after {time.perf_counter() - t0:.0f} s: {exc.message}")
+        last = getattr(exc, "last_preload_state", None)
+        if last is not None:   # the last converged state, to restart a diagnosis from it
+            path = out / (f"preload_{args.preset}_last_converged_"
+                          f"{last.mean_flexion_rad:.4f}rad.npz")
+            last.save(path)
+            print(f"last converged state ({last.grip_force_N:.3f} N) saved to {path}")
 
     print()
     print(" target  grip_N  s_Nm    p_max distal/middle/proximal kPa   LE_max (d/m/p)        "
