@@ -974,6 +974,32 @@ def element_min_principal_log_strain(mesh, displacement_m: np.ndarray) -> np.nda
     return 0.5 * np.log(ev.min(axis=1))
 
 
+def skin_overclosure_m(mesh, displacement_m: np.ndarray) -> dict:
+    """How far the deformed skin reaches into the covered handle (m; > 0: inside the contact
+    radius R = handle + covering), separately for the skin's vertices and for the midpoints of
+    its quadratic (P2) facets: ``{"vertices": max(R − r), "midpoints": max(R − r)}``.
+
+    Why: with contact on the vertices only (``PreloadParams.contact_nodes = 'vertices'``) the
+    P2 midpoints carry no contact and can sag through the covering. Measured on the coarse
+    shipped states: vertices 0.16 / 0.38 mm, midpoints 2.8 / 5.0 mm at 15 / 50 N (the handle
+    itself begins 1.5 mm inside R); default preset at 15 N: 0.13 vs 1.8 mm.
+    """
+    from skfem import Basis, ElementTetP2
+
+    from .mesh import to_skfem
+    basis = Basis(to_skfem(mesh), ElementTetP2(), intorder=1)
+    skin = skin_p2(mesh, basis)
+    nodes = np.unique(skin.facets)
+    u = np.asarray(displacement_m, dtype=float).reshape(-1, 3)
+    if u.shape[0] != basis.N:
+        raise ValueError(f"displacement has {u.shape[0]} nodes, the P2 mesh {basis.N}")
+    x = skin.points_m[nodes] + u[nodes]
+    R = mesh.handle_radius_m + mesh.covering_thickness_m
+    over = R - np.hypot(x[:, 0], x[:, 1])
+    vert = nodes < len(mesh.points)
+    return {"vertices": float(over[vert].max()), "midpoints": float(over[~vert].max())}
+
+
 def element_jacobian_range(mesh, displacement_m: np.ndarray, intorder: int = 4):
     """Per tetrahedron (min, max) of det F over degree-``intorder`` quadrature points: a
     distortion check finer than the solve's degree-2 points. Why: the mean-dilatation soft

@@ -166,7 +166,7 @@ def summary_entry(sweep: SweepResult) -> dict:
                          "T_at_f_min": round(float(sweep.T[s][0]), 6)} for s in SEGMENTS},
         **{k: sweep.meta[k] for k in ("max_contact_pressure_Pa", "max_compressive_log_strain",
                                       "max_compressive_log_strain_per_segment",
-                                      "soft_tissue_det_F_range",
+                                      "soft_tissue_det_F_range", "skin_overclosure_m",
                                       "newton_iterations", "load_steps", "cutbacks",
                                       "preload_s", "moments_Nm", "n_contact_nodes",
                                       "covering_compression_m", "covering_compression_limit_m")
@@ -406,6 +406,22 @@ def distortion_summary(mesh, state) -> dict:
     return {"soft_tissue_det_F_range": [round(lo, 4), round(hi, 4)]}
 
 
+def skin_overclosure_summary(mesh, state) -> dict:
+    """``skin_overclosure_m`` of a preloaded state (``fe_core.preload.skin_overclosure_m``):
+    how far the skin's vertices and its P2 facet midpoints reach into the covered handle;
+    logged as a warning when a midpoint goes deeper than the covering's linear range (the
+    contact acts on the vertices only unless ``[contact] nodes = "p2"``)."""
+    from fe_core.preload import skin_overclosure_m
+    over = skin_overclosure_m(mesh, state.displacement_m)
+    if over["midpoints"] > state.penetration_tol_m:
+        log(f"warning: preload {grip_label(state.grip_force_N)} N: the skin between contact "
+            f"nodes reaches {over['midpoints'] * 1e3:.2f} mm into the covered handle (contact "
+            f"vertices {over['vertices'] * 1e3:.2f} mm, covering {mesh.covering_thickness_m * 1e3:g}"
+            f" mm): contact acts on the skin's {state.contact_nodes} only; pressure and strain "
+            f"near the contact are unreliable")
+    return {"skin_overclosure_m": {k: round(v, 7) for k, v in over.items()}}
+
+
 def model_factory_for(config: Config, mesh, preset: str, grip_N: float,
                       cache: StageCache | None = None, preload: bool | None = None) -> ModelRecipe:
     """What the sweep solves at a grip level: the finger linearised about its preloaded state
@@ -425,7 +441,8 @@ def model_factory_for(config: Config, mesh, preset: str, grip_N: float,
         model = linearise(state, mesh, materials, palm, joints, contact)
         model.meta["contact_model"] = "linearised about the moment-driven preload (sticking contact)"
         model.meta.setdefault("summary", {}).update(preload_summary(state),
-                                                    **distortion_summary(mesh, state))
+                                                    **distortion_summary(mesh, state),
+                                                    **skin_overclosure_summary(mesh, state))
         return model
     return ModelRecipe(("preload", float(grip_N)), build)
 

@@ -215,6 +215,26 @@ def test_p2_skin_covers_the_skin_area_with_every_quadratic_node(mesh, setup):
     np.testing.assert_allclose(sk.points_m[ab], 0.5 * (pts[a] + pts[b]), rtol=0, atol=1e-15)
 
 
+def test_skin_overclosure_of_a_radial_shift(mesh, setup):
+    """An inward radial shift d of every node moves every skin node's r by −d exactly, so both
+    overclosures (vertices, P2 midpoints) grow by d; unloaded they are the pose's own gaps."""
+    from fe_core.preload import skin_overclosure_m
+    X = setup.basis.doflocs.T                      # P2 node positions, = DOF // 3
+    R = mesh.handle_radius_m + mesh.covering_thickness_m
+    zero = skin_overclosure_m(mesh, np.zeros(X.size))
+    nodes = np.unique(np.asarray(mesh.skin_facets)[:, :3])
+    r0 = np.hypot(X[nodes, 0], X[nodes, 1])
+    assert zero["vertices"] == pytest.approx(R - r0.min(), abs=1e-12)
+    assert zero["midpoints"] < 0 and zero["vertices"] < 0      # the pose does not overlap
+    d = 2e-4
+    r = np.hypot(X[:, 0], X[:, 1])
+    u = np.zeros_like(X)
+    u[:, :2] = -d * X[:, :2] / r[:, None]
+    shifted = skin_overclosure_m(mesh, u.ravel())
+    for k in ("vertices", "midpoints"):
+        assert shifted[k] == pytest.approx(zero[k] + d, abs=1e-12)
+
+
 def test_zero_state_is_unloaded(setup):
     z = zero_state(setup)
     assert z.grip_force_N == 0.0 and z.n_in_contact == 0
