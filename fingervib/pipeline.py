@@ -409,16 +409,17 @@ def distortion_summary(mesh, state) -> dict:
 def skin_overclosure_summary(mesh, state) -> dict:
     """``skin_overclosure_m`` of a preloaded state (``fe_core.preload.skin_overclosure_m``):
     how far the skin's vertices and its P2 facet midpoints reach into the covered handle;
-    logged as a warning when a midpoint goes deeper than the covering's linear range (the
-    contact acts on the vertices only unless ``[contact] nodes = "p2"``)."""
+    logged as a warning when, with contact on the vertices only (``[contact] nodes =
+    "vertices"``), a midpoint goes deeper than the covering's linear range. (With ``"p2"``
+    every skin node is a contact node and both figures are the covering's compression.)"""
     from fe_core.preload import skin_overclosure_m
     over = skin_overclosure_m(mesh, state.displacement_m)
-    if over["midpoints"] > state.penetration_tol_m:
+    if state.contact_nodes == "vertices" and over["midpoints"] > state.penetration_tol_m:
         log(f"warning: preload {grip_label(state.grip_force_N)} N: the skin between contact "
             f"nodes reaches {over['midpoints'] * 1e3:.2f} mm into the covered handle (contact "
             f"vertices {over['vertices'] * 1e3:.2f} mm, covering {mesh.covering_thickness_m * 1e3:g}"
-            f" mm): contact acts on the skin's {state.contact_nodes} only; pressure and strain "
-            f"near the contact are unreliable")
+            f" mm): contact acts on the skin's vertices only ([contact] nodes = \"p2\" puts it on "
+            f"every skin node); pressure and strain near the contact are unreliable")
     return {"skin_overclosure_m": {k: round(v, 7) for k, v in over.items()}}
 
 
