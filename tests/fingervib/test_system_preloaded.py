@@ -5,7 +5,7 @@ level) → fmpy co-simulation with the lumped palm/arm, against the monolithic d
 costs ~3-5 min here, so this module is the suite's longest (it runs on its own xdist worker).
 
 The preload states are shipped in ``tests/data/preload_coarse`` (the flexion ramp to 50 N costs
-~7 min here, on top of the module's ROMs; regenerate them with
+~20 min here, beyond the test budget; regenerate them with
 ``python tests/data/make_preload_states.py``). They are not trusted blindly: each is first
 re-evaluated with the current code (``fe_core.preload.equilibrium_check``): out-of-balance
 force within Newton's tolerance and grip within 0.5 % of its target, or the test fails.
@@ -71,8 +71,8 @@ def test_shipped_state_is_an_equilibrium_of_the_current_code(world, grip):
     assert abs(chk["grip_force_N"] / grip - 1.0) <= 0.005, chk
     assert state.uncovered_min_gap_m > 0
     # the covering's compression is physical (no AL limit for the compliant layer); beyond
-    # 10 % of its 1.5 mm it is flagged (its linear layer law), and it must not bottom out
-    # (measured with contact on every P2 skin node: 0.18 / 0.41 / 0.71 mm at 15 / 30 / 50 N)
+    # 10 % of its 1.5 mm it is flagged (its linear layer law), and it must stay far from
+    # bottoming out (measured 0.16 / 0.27 / 0.38 mm at 15 / 30 / 50 N)
     assert state.max_penetration_m < 0.5 * cfg.geometry.covering_thickness_m
 
 
