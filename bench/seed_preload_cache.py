@@ -9,7 +9,7 @@ Why: the default preset's flexion ramp to 50 N costs ~40 min here; a state compu
 Each state must be on the preset's mesh (its content hash), solved with the config's contact
 nodes and pressure order, within the grip tolerance (0.5 %) of one of the config's grip levels,
 and its residual re-evaluated with the current code must be within Newton's acceptance
-(``fe_core.preload._default_newton``). A state that fails is reported and not copied; states
+(``fe_core.preload.equilibrium_check``'s ``tolerance_N``). A state that fails is reported and not copied; states
 already cached are left alone.
 """
 from __future__ import annotations
@@ -21,8 +21,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fe_core.preload import (PreloadParams, PreloadState, _default_newton,  # noqa: E402
-                             equilibrium_check)
+from fe_core.preload import PreloadParams, PreloadState, equilibrium_check  # noqa: E402
 from fingervib import pipeline  # noqa: E402
 from fingervib.cache import StageCache, default_cache_dir  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
@@ -40,7 +39,6 @@ def main(argv=None) -> int:
     cache = StageCache(root)
     mesh = pipeline.mesh_stage(cfg, args.preset, root)
     setup = pipeline.preload_setup(cfg, mesh)
-    opts = _default_newton()
     tol = PreloadParams().grip_rtol
     bad = 0
     for path in args.states:
@@ -57,8 +55,7 @@ def main(argv=None) -> int:
             print(f"{path}: {exc}; skipped")
             bad += 1
             continue
-        limit = max(opts.atol + opts.rtol * chk["force_scale_N"],
-                    opts.stagnation_rtol * chk["force_scale_N"])
+        limit = chk["tolerance_N"]
         if not chk["residual_N"] <= limit:
             print(f"{path}: residual {chk['residual_N']:.3g} N above Newton's acceptance "
                   f"{limit:.3g} N with the current code; skipped")

@@ -85,7 +85,7 @@ class NewtonOptions:
     # to the minimiser of the quadratic through |R(0)|², its slope −2|R(0)|² (exact for the
     # Newton direction of an exact tangent) and |R(α)|², clipped to [0.1 α, 0.5 α], at most
     # ``line_search_backtracks`` times (residuals only; the tangent once at the accepted α);
-    # if none decreases |R| the shortest is taken. Why: a lightly loaded finger whose pad
+    # if none decreases |R| the trial with the smallest |R| is taken. Why: a lightly loaded finger whose pad
     # slides has a near-singular tangent (slipping nodes carry no tangential stiffness), the
     # Newton step swings the distal phalanx by ±0.003 rad across the 20 µm friction
     # regularisation and full steps cycle (measured on the default preset at 1.1–1.8 N).

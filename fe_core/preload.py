@@ -1400,7 +1400,9 @@ def equilibrium_check(setup: PreloadSetup, state: PreloadState) -> dict:
 
     Returns ``residual_N`` (|R_q(q) − s m|, the out-of-balance generalised force with the
     state's own friction history), ``force_scale_N`` (what the Newton tolerance is relative
-    to) and the recomputed ``grip_force_N``. A state from another mesh raises ValueError.
+    to), ``tolerance_N`` (the largest residual the setup's Newton accepts at that scale:
+    converged, atol + rtol × scale, or a stagnated best iterate, stagnation_rtol × scale) and
+    the recomputed ``grip_force_N``. A state from another mesh raises ValueError.
     Does not change the setup's contact history.
     """
     mesh_hash = setup.mesh.content_hash() if hasattr(setup.mesh, "content_hash") else ""
@@ -1420,8 +1422,12 @@ def equilibrium_check(setup: PreloadSetup, state: PreloadState) -> dict:
         scale = ctl.force_scale(z, 1.0)
         st = setup.problem.contact_state(z[:-1], 1.0)
     fN = (st.normal_force[:, None] * st.normal).sum(axis=0)
+    opts = setup.params.newton
+    tol = opts.atol + opts.rtol * scale
+    if opts.stagnation_rtol is not None:
+        tol = max(tol, opts.stagnation_rtol * scale)
     return {"residual_N": float(np.linalg.norm(R[:-1])), "force_scale_N": float(scale),
-            "grip_force_N": float(np.linalg.norm(fN))}
+            "tolerance_N": float(tol), "grip_force_N": float(np.linalg.norm(fN))}
 
 
 def _refine(run: _Runner, ramp: list, target: float, tol: float, fail) -> _Record:

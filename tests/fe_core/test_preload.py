@@ -325,6 +325,8 @@ def test_equilibrium_check_of_a_stored_state(preloaded, setup, tmp_path):
     st = PreloadState.load(p)
     chk = equilibrium_check(setup, st)
     assert chk["residual_N"] <= 2e-5 + 1e-6 * chk["force_scale_N"], chk
+    # the setup is strict (no stagnation acceptance): its tolerance is the converged one
+    assert chk["tolerance_N"] == pytest.approx(2e-5 + 1e-6 * chk["force_scale_N"], rel=1e-12)
     assert chk["grip_force_N"] == pytest.approx(st.grip_force_N, rel=1e-9)
     import dataclasses
     bumped = dataclasses.replace(st, moment_scale_Nm=st.moment_scale_Nm * 1.01)

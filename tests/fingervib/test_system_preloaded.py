@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 
 from fe_core.harmonic import solve_harmonic, transmissibility
-from fe_core.preload import PreloadState, _default_newton, equilibrium_check
+from fe_core.preload import PreloadState, equilibrium_check
 from fingervib import pipeline, system_model as sm
 from fingervib.cache import StageCache
 from fingervib.config import config_from_dict
@@ -63,11 +63,10 @@ def world(tmp_path_factory):
 def test_shipped_state_is_an_equilibrium_of_the_current_code(world, grip):
     cfg, _, _, checks = world
     state, chk = checks[grip]
-    # Newton's acceptance (fe_core.preload._default_newton): converged at atol 2e-5 N + rtol
-    # 1e-6 of the force scale, or a stagnated best iterate at ≤ 1e-4 of the force scale
-    opts = _default_newton()
-    assert chk["residual_N"] <= max(opts.atol + opts.rtol * chk["force_scale_N"],
-                                    opts.stagnation_rtol * chk["force_scale_N"]), chk
+    # Newton's acceptance (equilibrium_check's tolerance_N, from fe_core.preload._default_newton):
+    # converged at atol 2e-5 N + rtol 1e-6 of the force scale, or a stagnated best iterate at
+    # ≤ 1e-4 of the force scale
+    assert chk["residual_N"] <= chk["tolerance_N"], chk
     assert abs(chk["grip_force_N"] / grip - 1.0) <= 0.005, chk
     assert state.uncovered_min_gap_m > 0
     # the covering's compression is physical (no AL limit for the compliant layer); beyond
