@@ -39,7 +39,8 @@ Adaptive sampling and error estimate
 ------------------------------------
 Samples are evenly spaced in log f over the fitting range (10–5000 Hz) plus a few below 10 Hz
 and the static solve. Fits of order n and n − 6 from the same samples are compared on a dense
-grid: their difference, as % of each curve's peak, is the error estimate (conservative: it is
+grid: their difference, as % of each curve's peak (or of its output's peak over a vector
+input, ``input_groups``), is the error estimate (conservative: it is
 roughly the error of the n − 6 fit). A new solve goes where they disagree most (relative to the
 band's target) until the targets are met or the solve budget is spent. 2–3 solves are held back
 and never fitted: they check the estimate. The stated error per band is the larger of both.
@@ -341,10 +342,24 @@ class RationalFit:
         return np.einsum("kn,npm->kpm", 1.0 / (s[:, None] - self.poles[None, :]), self.residues)
 
 
-def curve_peaks(H: np.ndarray) -> np.ndarray:
+def curve_peaks(H: np.ndarray, input_groups: Sequence[Sequence[int]] | None = None) -> np.ndarray:
     """Peak |H| over frequency of each curve (p, m); 1 where a curve is identically zero so
-    that normalised errors stay finite."""
-    pk = np.nanmax(np.abs(H), axis=0)
+    that normalised errors stay finite.
+
+    ``input_groups``: sets of input columns that are the components of one vector input (the
+    handle's acceleration in x, y, z). The curves of an output and a group share one peak, that
+    of the output's response to the vector, max_f ‖H[f, o, group]‖₂: an error is then measured
+    against what the output does for an input of unit size in any direction, whatever frame
+    the components are written in. Per curve, a cross term that is near zero in the model's
+    frame (the normal grip force per handle motion along the handle's axis, ~0.05 % of its
+    response across the axis) would otherwise turn an absolute error far below anything
+    physical into several % of "its" peak. Columns in no group keep their own peak.
+    """
+    A = np.abs(H)
+    pk = np.nanmax(A, axis=0)
+    for grp in input_groups or ():
+        cols = list(grp)
+        pk[:, cols] = np.nanmax(np.sqrt(np.sum(A[..., cols] ** 2, axis=-1)), axis=0)[:, None]
     return np.where(pk > 0, pk, 1.0)
 
 
@@ -465,7 +480,8 @@ class ReducedModel:
     """Continuous-time, strictly proper, stable ROM  x' = A x + B u, y = C x (+ D u, D = 0).
 
     Inputs are handle accelerations, outputs segment accelerations and forces (SI). Error
-    figures are % of each curve's peak per band (``band_names``/``band_limits_hz``):
+    figures are % of each curve's peak (``meta['input_groups']``: of the output's peak over
+    a vector input, :func:`curve_peaks`) per band (``band_names``/``band_limits_hz``):
     ``error_estimate_pct`` from the n vs n − 6 comparison on a dense grid,
     ``holdout_error_pct`` from solves never used in the fit (NaN: no hold-out in that band),
     both maxima over curves; ``curve_error_pct`` (bands, p, m) is the larger of both per curve.
@@ -660,7 +676,8 @@ class VectorFittingReductor:
     solves below it, ``n_initial`` initial solves (static + low + log grid), ``holdout_fractions``
     positions of the hold-out solves in the log range, ``max_solves`` budget incl. hold-outs,
     ``order_step`` the n vs n − step comparison, ``max_order`` cap, ``zeta_min`` optional
-    damping floor, ``bands`` error bands with targets.
+    damping floor, ``bands`` error bands with targets, ``input_groups`` input columns whose
+    curves share a peak (:func:`curve_peaks`; also the fit's weights).
     """
 
     def __init__(self, sampler: Sampler, input_names: Sequence[str], output_names: Sequence[str], *,
@@ -671,8 +688,14 @@ class VectorFittingReductor:
                  zeta_min: float | None = None, n_iter: int = 15,
                  bands=DEFAULT_BANDS, n_dense: int = 1200, name: str = "finger_rom",
                  grip_force_N: float | None = None, meta: Mapping | None = None,
-                 verbose: bool = False):
+                 input_groups: Sequence[Sequence[int]] | None = None, verbose: bool = False):
         self.sampler = sampler
+        self.input_groups = None if input_groups is None else tuple(tuple(int(j) for j in g)
+                                                                    for g in input_groups)
+        for g in self.input_groups or ():
+            if not g or min(g) < 0 or max(g) >= len(input_names):
+                raise ValueError(f"input group {g} is not a set of the {len(input_names)} "
+                                 "input columns")
         self.input_names = tuple(input_names)
         self.output_names = tuple(output_names)
         self.f_min_hz, self.f_max_hz = float(f_min_hz), float(f_max_hz)
@@ -772,11 +795,11 @@ class VectorFittingReductor:
             H_hold = self._stack(f_hold)
             f_dense = self._dense(ff)
             # peaks from data: samples and hold-outs; refined below by the fit's own curve
-            peaks = curve_peaks(np.concatenate([H_fit, H_hold]))
+            peaks = curve_peaks(np.concatenate([H_fit, H_hold]), self.input_groups)
             fits = self._fit_ladder(ff, H_fit, dc, peaks)
             n, est, score, ev_n, ev_ref = self._assess(fits, f_dense, peaks)
             fit = fits[n]
-            peaks = np.maximum(peaks, curve_peaks(ev_n))
+            peaks = np.maximum(peaks, curve_peaks(ev_n, self.input_groups))
             if ev_ref is not None:
                 est = band_errors_pct(f_dense, ev_n, ev_ref, peaks, self.bands)
             hold = band_errors_pct(np.array(f_hold), fit(f_hold), H_hold, peaks, self.bands)
@@ -850,6 +873,7 @@ class VectorFittingReductor:
         A, B, C, D = realise(fit)
         meta = dict(self.meta)
         meta.update(rom_method="relaxed vector fitting, common poles, 1/peak weights, exact DC",
+                    input_groups=None if self.input_groups is None else [list(g) for g in self.input_groups],
                     build_seconds=round(seconds, 3), order_step=self.order_step,
                     zeta_min=self.zeta_min,
                     history=[dict(n_fit=h.n_fit, order=h.order,

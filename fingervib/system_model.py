@@ -44,9 +44,17 @@ a pole at s = 0 nor a feedthrough is a stable, strictly proper ROM. The design:
    block; in-band error ≤ f/f_ft of that term (0.1 % at 1 kHz); at a 50 µs step the lag has
    settled within the step (e^{−314}).
 
-Errors (``ReducedModel.error_pct``): % of each curve's peak of the FMU's own transfer
-functions (per unit acceleration) over 10–5000 Hz, against direct solves never used in the
-fit (hold-outs of the reductor + extra validation solves), max over curves, per band.
+Errors (``ReducedModel.error_pct``): the FMU's own transfer functions (per unit
+acceleration) over 10–5000 Hz against direct solves never used in the fit (hold-outs of the
+reductor + extra validation solves), max over curves, per band, each curve's error in % of the
+peak of its output's response to the vector input it is a component of (handle acceleration,
+MCP acceleration: ``INPUT_GROUPS``, ``fe_core.rom.curve_peaks``), i.e. of what that output
+does for a unit acceleration in any direction. Why not each curve's own peak: the normal grip
+force per handle motion along the handle's axis is ~0.05 % of its response across the axis;
+against that near-zero curve's own peak an absolute error of 2e-5 N per m/s² read as 3 % (on
+the coarse 15 N finger with contact on the P2 skin nodes, where every other curve was within
+0.5 %), and the figure would change with the frame the components are written in. The per-curve
+figures are kept in ``meta["per_curve_peak_error_pct"]``.
 """
 from __future__ import annotations
 
@@ -78,10 +86,14 @@ OUTPUTS = MOTION_OUTPUTS + FORCE_OUTPUTS
 INTEGRATED = tuple(zip(ACC_INPUTS, VEL_INPUTS, DISP_INPUTS))
 
 FORCE_WEIGHT_HZ = (2.0, 5.0, 20000.0)
+#: the fitted inputs (ROM_INPUTS[:6]) as two vectors: handle displacement x, y, z and MCP
+#: displacement x, y, z; an output's curves of one vector share its peak (module docstring)
+INPUT_GROUPS = ((0, 1, 2), (3, 4, 5))
 FEEDTHROUGH_LAG_HZ = 1.0e6
 BANDS = (("below_10Hz", 0.0, 10.0, None), ("10_1000Hz", 10.0, 1000.0, 1.0),
          ("1_5kHz", 1000.0, 5000.0, 3.0))
-ROM_CODE_VERSION = "system-rom-3"  # 2: 24 validation solves; 3: orders 54-90, 20 VF iterations
+ROM_CODE_VERSION = "system-rom-4"  # 2: 24 validation solves; 3: orders 54-90, 20 VF iterations;
+# 4: errors and fit weights per output and vector input (INPUT_GROUPS)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -225,7 +237,8 @@ def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", 
               min_order=54, max_order=90, n_iter=20, bands=BANDS)
     kw.update(reductor_kw)
     red = VectorFittingReductor(sampler, ROM_INPUTS[:6], OUTPUTS, name="finger_fe_rom",
-                                grip_force_N=grip_N, verbose=verbose, **kw)
+                                grip_force_N=grip_N, input_groups=INPUT_GROUPS, verbose=verbose,
+                                **kw)
     fit_rom = red.reduce()
     from fe_core.rom import ReducedModel as _RM, vector_fit, realise
     order = int(fit_rom.order)
@@ -245,9 +258,13 @@ def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", 
                      poles=poles, sample_freqs_hz=fit_rom.sample_freqs_hz)
         f_all = np.array(sorted(f for f in sampler.samples if f >= 10.0))
         G_all = per_acceleration_direct(np.stack([sampler.samples[f] for f in f_all]), f_all)
-        peaks = np.maximum(curve_peaks(G_all), curve_peaks(fmu_transfer(stored, np.geomspace(10.0, 5000.0, 600))))
+        G_dense = fmu_transfer(stored, np.geomspace(10.0, 5000.0, 600))
+        peaks = np.maximum(curve_peaks(G_all, INPUT_GROUPS), curve_peaks(G_dense, INPUT_GROUPS))
         G_rom = fmu_transfer(stored, f_val)
         err_val = fmu_errors_pct(G_rom, G_ref, f_val, peaks)
+        # the same errors against each curve's own peak, for the record (module docstring)
+        err_curve = fmu_errors_pct(G_rom, G_ref, f_val,
+                                   np.maximum(curve_peaks(G_all), curve_peaks(G_dense)))
         msg = (f"ROM validation round {rnd}: {len(f_val)} fresh solves, order {order}, "
                f"errors {np.round(err_val, 3)} % of peak")
         log.info(msg)
@@ -258,11 +275,12 @@ def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", 
         f_fit = np.array(sorted(sampler.samples))
         data = np.stack([sampler(f) for f in f_fit])
         from fe_core.rom import split_poles
+        fit_peaks = curve_peaks(data, INPUT_GROUPS)   # the reductor's weights
         cands = [vector_fit(f_fit, data, order, n_iter=kw["n_iter"], zeta_min=kw.get("zeta_min"),
-                            init=split_poles(poles))]
+                            init=split_poles(poles), peaks=fit_peaks)]
         if order + 6 <= min(kw["max_order"] + 6, 2 * (int(np.sum(f_fit > 0)) // 2)):
             cands.append(vector_fit(f_fit, data, order + 6, n_iter=kw["n_iter"],
-                                    zeta_min=kw.get("zeta_min")))
+                                    zeta_min=kw.get("zeta_min"), peaks=fit_peaks))
         fit = min(cands, key=lambda c: c.rms)  # the refit continues from the current poles
         order = fit.order
         fit_A, fit_B, fit_C, _ = realise(fit)
@@ -279,6 +297,8 @@ def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", 
         fit_holdout_error_pct=[None if not np.isfinite(x) else float(x) for x in fit_rom.holdout_error_pct],
         validation={"freqs_hz": f_val.tolist(),
                     "error_pct": [None if not np.isfinite(x) else float(x) for x in err_val]},
+        error_normalisation="per output and vector input (INPUT_GROUPS)",
+        per_curve_peak_error_pct=[None if not np.isfinite(x) else float(x) for x in err_curve],
         n_direct_solves=len(sampler.samples), fit_order=order,
         rom_seconds=round(time.perf_counter() - t0, 2),
         direct_solve_s=round((time.perf_counter() - t0) / max(len(sampler.samples), 1), 3))
@@ -500,7 +520,8 @@ def assembled_statespace(rom, config, shaker: bool = False, link_direction=None)
 
 
 def assembled_error_pct_of_peak(sys, direct) -> np.ndarray:
-    """|G − Y| in % of each channel's peak, (n_freq, 9, 3): the assembled system's
+    """|G − Y| in % of peak, (n_freq, 9, 3), each output's peak over the handle vector (the
+    ROM's measure, ``INPUT_GROUPS``): the assembled system's
     handle_acc → segment-acceleration channels (``transmissibility_channels``) against a
     direct monolithic solve ``direct`` (``fe_core.harmonic.FrequencyResponse``, its first 9
     outputs the segment motions). Each peak is the larger of the two models' on a dense
@@ -509,7 +530,8 @@ def assembled_error_pct_of_peak(sys, direct) -> np.ndarray:
     G = transmissibility_channels(sys, direct.freqs_Hz)
     Y = direct.Y[:, :9, :]
     dense = transmissibility_channels(sys, np.geomspace(10, 5000, 300))
-    return np.abs(G - Y) / np.maximum(curve_peaks(dense), curve_peaks(Y)) * 100
+    hand = (INPUT_GROUPS[0],)   # the ROM's error measure: per output and handle vector
+    return np.abs(G - Y) / np.maximum(curve_peaks(dense, hand), curve_peaks(Y, hand)) * 100
 
 
 def transmissibility_channels(sys, f_hz) -> np.ndarray:

@@ -111,6 +111,48 @@ def test_enforce_stability_flips_and_floors_damping():
     assert out.upper[2] == ps.upper[2]
 
 
+def test_grouped_peaks_are_the_vector_input_peak_and_frame_invariant():
+    """curve_peaks with input groups: each output's curves of a group share max_f ‖H[f, o, g]‖₂,
+    unchanged (to round-off) when the group's components are rotated into another frame; a
+    column in no group keeps its own peak."""
+    rng = np.random.default_rng(3)
+    H = rng.standard_normal((40, 5, 7)) + 1j * rng.standard_normal((40, 5, 7))
+    H[:, 2, 2] *= 1e-4            # a near-zero cross term, as the grip force along the axis
+    groups = ((0, 1, 2), (3, 4, 5))
+    pk = rom.curve_peaks(H, groups)
+    by_hand = np.sqrt((np.abs(H[:, 2, :3]) ** 2).sum(axis=1)).max()
+    np.testing.assert_allclose(pk[2, :3], by_hand, rtol=1e-14)
+    np.testing.assert_array_equal(pk[:, 6], np.abs(H[:, :, 6]).max(axis=0))
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    Hr = H.copy()
+    Hr[..., :3] = H[..., :3] @ q   # the same physical input written in a rotated frame
+    np.testing.assert_allclose(rom.curve_peaks(Hr, groups), pk, rtol=1e-12)
+    # per curve the near-zero term's own peak is ~1e-4 of the group's: the case groups exist for
+    assert rom.curve_peaks(H)[2, 2] < 1e-3 * pk[2, 2]
+
+
+def test_reductor_rejects_an_input_group_outside_its_inputs(chain):
+    with pytest.raises(ValueError, match="input group"):
+        rom.VectorFittingReductor(chain.response, chain.input_names, chain.output_names,
+                                  input_groups=((0, 1, 3),))
+
+
+def test_reductor_with_input_groups_states_errors_in_the_grouped_measure(chain, dense):
+    """Fitted with the handle's x, y, z as one vector input: converged, and its stated errors
+    bound the true ones measured the same way (output peak over the vector, dense grid)."""
+    red = rom.VectorFittingReductor(chain.response, chain.input_names, chain.output_names,
+                                    input_groups=((0, 1, 2),))
+    model = red.reduce()
+    f, H_ref = dense
+    peaks = rom.curve_peaks(H_ref, ((0, 1, 2),))
+    err = rom.band_errors_pct(f, model.frequency_response(f), H_ref, peaks, model.bands)
+    true = err.reshape(err.shape[0], -1).max(axis=1)
+    stated = np.array([model.error_pct[b] for b in model.band_names])
+    assert model.converged and model.meta["input_groups"] == [[0, 1, 2]]
+    assert true[1] <= 1.0 and true[2] <= 3.0, true
+    assert np.all(true[1:] <= 2.0 * stated[1:]), (true, stated)
+
+
 def test_unstable_model_is_rejected():
     A = np.array([[-1.0, 0.0], [0.0, 0.5]])
     with pytest.raises(rom.UnstableModelError):

@@ -98,7 +98,8 @@ def test_rom_meets_issue_targets_on_unfitted_solves(fe):
 
 def test_assembled_bode_matches_monolithic_direct_solve(fe, direct):
     """python-control interconnection (ROM + lumped palm/arm + handle kinematics) against the
-    monolithic FE solve: within the ROM's stated error (% of each curve's peak)."""
+    monolithic FE solve: within the ROM's stated error (% of each output's peak over the handle
+    vector, the ROM's measure)."""
     cfg, _, _, rom = fe
     sys = sm.assembled_statespace(rom, cfg)
     assert sys.ninputs == 3 and "distal_acc_x" in sys.output_labels
