@@ -233,10 +233,9 @@ class PreloadParams:
     grip_rtol            root-search tolerance on the grip force (0.5 %)
     pressure_order       soft-tissue pressure per element: 0 constant (P2–P0, default), 1
                          linear discontinuous (P2–P1disc); ``fe_core.hyperelastic``
-    contact_nodes        skin nodes the contact acts on: 'vertices' (the P1 nodes only,
-                         default; their P2 midpoints sink through the covering, see
-                         ``skin_overclosure_m``) or 'p2' (every node of the quadratic skin
-                         facets, ``SkinP2``; fingervib/default.toml says why not yet default)
+    contact_nodes        skin nodes the contact acts on: 'p2' (every node of the quadratic
+                         skin facets, ``SkinP2``; default) or 'vertices' (the P1 nodes only,
+                         whose P2 midpoints sink through the covering: ``skin_overclosure_m``)
     backend              linear solver for Newton (``fe_core.solvers.factorize``)
     """
     moment_ratio: tuple[float, float, float] = (0.3, 1.0, 3.0)  # fingervib/default.toml
@@ -258,7 +257,7 @@ class PreloadParams:
     grip_rtol: float = 0.005
     max_root_iterations: int = 15
     pressure_order: int = 0
-    contact_nodes: str = "vertices"
+    contact_nodes: str = "p2"
     newton: NewtonOptions = field(default_factory=_default_newton)
     backend: str = "auto"
 

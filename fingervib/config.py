@@ -115,8 +115,8 @@ class ContactConfig:
     friction_coefficient: float = 0.3
     # skin nodes the preload's contact acts on: "p2" every node of the quadratic skin facets,
     # "vertices" the P1 vertices only, whose P2 midpoints sink through the covering
-    # (fe_core.preload.SkinP2, skin_overclosure_m; default.toml says why it is the default)
-    nodes: Literal["vertices", "p2"] = "vertices"
+    # (fe_core.preload.SkinP2, skin_overclosure_m; default.toml)
+    nodes: Literal["vertices", "p2"] = "p2"
 
 
 @dataclass(frozen=True)

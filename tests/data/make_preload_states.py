@@ -7,9 +7,10 @@ Runs the pipeline's preload stage (``fingervib.pipeline.preload_stage``: one fle
 re-checks each state's equilibrium with ``fe_core.preload.equilibrium_check`` and copies it
 here as ``preload_<G>N.npz``. Needed when the coarse mesh (gmsh, ``fe_core.mesh``) or the
 preload's physics change; tests/fingervib/test_system_preloaded.py says so when it is.
-Measured here (session 6, 2 cores shared with two other jobs): 26 min; 15 / 30 / 50 N
-reached after 971 / 1202 / 1550 s of ramp, residuals 1.8e-5 / 6.0e-7 / 3.0e-7 N. A state whose
-physics did not change need not be committed again: only its wall-time field differs.
+Measured here (session 7, contact on every P2 skin node, 2 cores shared with another job):
+15 / 30 / 50 N reached after ~280 / 355 / 433 s of ramp, 161 / 197 / 242 Newton iterations,
+residuals 1.6e-6 / 1.5e-6 / 3.7e-8 N. A state whose physics did not change need not be
+committed again: only its wall-time field differs.
 """
 from __future__ import annotations
 
