@@ -80,6 +80,12 @@ class NewtonOptions:
     # iterate is accepted (status 'stagnated' in the record, its residual kept).
     stagnation_rtol: float | None = None
     stagnation_iterations: int = 6
+    # A new best |R| counts as progress (for stagnation and for line_search_after) only if it is
+    # this fraction below the previous best; the accepted iterate is still the lowest. Why:
+    # with the line search on, steps of α ~ 1e-5 at the residual floor lowered |R| in its 4th
+    # digit (default preset, 28 N: 2.867e-5 N for 18 iterations, 9 s each) and so never
+    # counted as stagnating until max_iter.
+    stagnation_progress: float = 1e-3
     # Residual line search (off: full Newton steps, halved only on element inversion). On:
     # a correction that does not decrease |R| by the Armijo factor (1 − 1e-4 α) is shortened
     # to the minimiser of the quadratic through |R(0)|², its slope −2|R(0)|² (exact for the
@@ -199,8 +205,8 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
     for it in range(opts.max_iter + 1):
         rn = float(np.linalg.norm(R))
         rec["residual_norms"].append(rn)
-        if rn < best[0]:
-            best = (rn, u, it)
+        if rn < best[0]:   # the lowest iterate, and when |R| last made real progress
+            best = (rn, u, it if rn < (1.0 - opts.stagnation_progress) * best[0] else best[2])
         log.debug("λ %.6g it %d |R| %.3e |ΔuR| %s α %s", load_factor, it, rn,
                   "-" if e_last is None else f"{e_last:.3e}",
                   rec["line_search"][-1] if rec.get("line_search") else "-")

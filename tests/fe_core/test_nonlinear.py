@@ -189,6 +189,34 @@ def test_stagnation_accepts_the_best_iterate_only_below_its_tolerance():
         newton_solve(prob, np.zeros(1), 1.0, too_tight)
 
 
+class _CreepingFloor:
+    """|R| at a floor 1e-5 that each Newton step lowers only in its 9th digit (a tangent that
+    misses the 1e-9 e^u term): as Newton with tiny line-search steps at PARDISO's round-off."""
+
+    def residual(self, u, lf):
+        return np.array([1e-5 + 1e-9 * np.exp(u[0])])
+
+    def tangent(self, u, lf):
+        return sp.csr_matrix([[1.0]])
+
+    def force_scale(self, u, lf):
+        return 1.0
+
+
+def test_stagnation_ignores_improvements_below_its_progress_fraction():
+    opts = NewtonOptions(rtol=1e-12, atol=1e-14, max_iter=25, stagnation_rtol=1e-4,
+                         stagnation_iterations=6)
+    u, rec = newton_solve(_CreepingFloor(), np.zeros(1), 1.0, opts)
+    r = rec["residual_norms"]
+    assert all(b < a for a, b in zip(r, r[1:]))          # every iterate is a new best ...
+    assert rec["iterations"] == 6                         # ... but none is progress
+    assert rec["stagnated_residual"] == min(r)            # the lowest is accepted
+    counted = NewtonOptions(rtol=1e-12, atol=1e-14, max_iter=25, stagnation_rtol=1e-4,
+                            stagnation_iterations=6, stagnation_progress=0.0)
+    _, rec0 = newton_solve(_CreepingFloor(), np.zeros(1), 1.0, counted)
+    assert rec0["iterations"] == 25                       # every new best counted: max_iter
+
+
 class _SlidingPad:
     """A soft spring k u and regularised Coulomb friction F u/√(u² + δ²) against a load f:
     the finger's sliding pad in one unknown. Away from |u| ≲ δ the tangent is ~k, so a full
