@@ -9,7 +9,7 @@ that the state is an equilibrium of it (``fe_core.preload.equilibrium_check``) a
 the k eigenvalues of the load-controlled tangent nearest −1 (``fe_core.preload.stiffness_modes``),
 how localised each mode is and where it peaks. A negative eigenvalue with participation ≪ 1 at
 a contact node is a local element instability, not the finger's limit load.
-Measured (coarse, shipped 15 N P2–P0 state tests/data/preload_coarse/preload_15N.npz):
+Measured (coarse, shipped 15 N P2–P0 state then tests/data/preload_coarse/preload_15N.npz, vertex contact):
 eigenvalue −1.36 (participation 5e-4, a soft_middle contact node, elements det F 0.07 … 2.1),
 then 0.066 and 0.071 (DIP/PIP rotations, participation 0.36 / 0.32).
 """

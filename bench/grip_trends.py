@@ -5,7 +5,8 @@ maximum of each segment's eq. 7 transmissibility, per stored preload state.
     python bench/grip_trends.py --config middle_beta.toml                    # + a config overlay
     python bench/grip_trends.py --states DIR --preset default                # states of another preset
 
-The states (``preload_<G>N.npz``, default ``tests/data/preload_coarse``) are linearised with the
+The states (``preload_<G>N*.npz``, default the shipped ``fingervib/preload_states/<preset>``) are
+linearised with the
 config's materials, joints, palm/arm and contact (``--config`` lays a TOML over the embedded
 default, e.g. ``[materials.soft_middle]`` / ``rayleigh = { alpha_per_s = 0.0, beta_s = 0.012 }``)
 and swept on ``--n-freq`` log-spaced frequencies 10–5000 Hz (excitation (1, 1, 1)). Listing every
@@ -49,7 +50,8 @@ def local_maxima(f: np.ndarray, T: np.ndarray, f_max: float = 2000.0) -> list[tu
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--states", type=Path, default=ROOT / "tests" / "data" / "preload_coarse")
+    ap.add_argument("--states", type=Path, default=None,
+                    help="directory of preload_<G>N*.npz (default: the preset's shipped states)")
     ap.add_argument("--preset", default="coarse")
     ap.add_argument("--config", default=None, help="TOML laid over the embedded default")
     ap.add_argument("--n-freq", type=int, default=150)
@@ -58,15 +60,15 @@ def main(argv=None) -> int:
     cfg = load_config(args.config)
     mesh = pipeline.mesh_stage(cfg, args.preset, args.cache)
     f = np.geomspace(10.0, 5000.0, args.n_freq)
-    paths = sorted(args.states.glob("preload_*N.npz"),
-                   key=lambda p: float(p.stem.split("_")[-1][:-1]))
-    if not paths:
-        print(f"no preload_<G>N.npz in {args.states}")
+    states_dir = args.states or pipeline.SHIPPED_PRELOAD_DIR / args.preset
+    loaded = sorted(((PreloadState.load(p), p) for p in states_dir.glob("preload_*N*.npz")),
+                    key=lambda sp: sp[0].grip_force_N)
+    if not loaded:
+        print(f"no preload_<G>N*.npz in {states_dir}")
         return 1
     print(f"config {args.config or '(embedded default)'}, preset {args.preset}, "
           f"{args.n_freq} frequencies")
-    for path in paths:
-        st = PreloadState.load(path)
+    for st, path in loaded:
         if st.mesh_hash != mesh.content_hash():
             print(f"{path.name}: computed on another mesh ({st.mesh_hash[:12]}), skipped")
             continue

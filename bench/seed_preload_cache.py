@@ -1,8 +1,13 @@
 """Put stored preload states (``PreloadState`` npz, e.g. from bench/bench_preload.py) into the
-pipeline's cache, after checking each is an equilibrium of the current code for the config.
+pipeline's cache, or ship them with the package, after checking each is an equilibrium of the
+current code for the config.
 
-    python bench/seed_preload_cache.py bench/data/preload_default/*.npz --preset default \\
-        [--config FILE.toml] [--cache-dir DIR]
+    python bench/seed_preload_cache.py STATES/*.npz --preset default \\
+        [--config FILE.toml] [--cache-dir DIR | --ship]
+
+``--ship`` writes them to ``fingervib/preload_states/<preset>`` under their cache names instead (the
+pipeline then serves them to every install whose config, preset, grip and mesh give the same
+name, after the same equilibrium check: ``fingervib.pipeline._serve_shipped_preload``).
 
 Why: the default preset's flexion ramp to 50 N costs ~40 min here; a state computed once
 (``bench_preload.py --out``) can serve ``fingervib run`` / ``sweep`` with the preload on.
@@ -33,6 +38,8 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="default")
     ap.add_argument("--config", type=Path, default=None)
     ap.add_argument("--cache-dir", type=Path, default=None)
+    ap.add_argument("--ship", action="store_true",
+                    help="write to fingervib/preload_states (package data), not the cache")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
     root = args.cache_dir or default_cache_dir()
@@ -62,7 +69,15 @@ def main(argv=None) -> int:
             bad += 1
             continue
         dst = pipeline._preload_path(cfg, mesh, args.preset, level[0], cache)
-        if dst.exists():
+        if args.ship:
+            ship = pipeline.shipped_preload_path(args.preset, dst)
+            ship.parent.mkdir(parents=True, exist_ok=True)
+            for old in ship.parent.glob(f"preload_{level[0]:g}N_*.npz"):
+                if old.name != ship.name:   # this level for another config/mesh/code: stale
+                    print(f"  replaces {old.name}")
+                    old.unlink()
+            dst = ship
+        if dst.exists() and not args.ship:
             print(f"{path}: {level[0]:g} N already cached ({dst}); left alone")
             continue
         dst.parent.mkdir(parents=True, exist_ok=True)

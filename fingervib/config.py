@@ -88,6 +88,10 @@ class GripConfig:
     # soft-tissue pressure per element in the preload and its linearisation: "constant"
     # (P2–P0) or "linear" (P2–P1disc); see fe_core.hyperelastic
     soft_tissue_pressure: Literal["constant", "linear"] = "constant"
+    # serve a grip level from fingervib/preload_states when a state of exactly this config,
+    # preset, grip and mesh is shipped and is an equilibrium of the current code (it is
+    # re-checked); false: always run the flexion ramp
+    shipped_states: bool = True
 
 
 @dataclass(frozen=True)

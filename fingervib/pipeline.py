@@ -169,7 +169,8 @@ def summary_entry(sweep: SweepResult) -> dict:
                                       "soft_tissue_det_F_range", "skin_overclosure_m",
                                       "newton_iterations", "load_steps", "cutbacks",
                                       "preload_s", "moments_Nm", "n_contact_nodes",
-                                      "covering_compression_m", "covering_compression_limit_m")
+                                      "covering_compression_m", "covering_compression_limit_m",
+                                      "preload_source")
            if k in sweep.meta},
     }
 
@@ -268,6 +269,73 @@ def _preload_path(config: Config, mesh, preset: str, grip_N: float, cache: Stage
     return cache.root / "preload" / f"preload_{grip_label(grip_N)}N_{key}.npz"
 
 
+#: preload states shipped with the package (``fingervib/preload_states/<preset>/``), named as
+#: the cache names them (``_preload_path``: the grip and the hash of everything the state
+#: depends on, preset and mesh included)
+SHIPPED_PRELOAD_DIR = Path(__file__).resolve().parent / "preload_states"
+
+
+def _source_path(preload_path: Path) -> Path:
+    return preload_path.with_name(preload_path.stem + ".source.json")
+
+
+def shipped_preload_path(preset: str, preload_path: Path) -> Path:
+    return SHIPPED_PRELOAD_DIR / preset / preload_path.name
+
+
+def _serve_shipped_preload(config: Config, mesh, preset: str, path: Path, grip_N: float,
+                           setup=None):
+    """Copy the shipped state of this cache entry (same file name, so the same config, preset,
+    grip, mesh and preload code) into the cache if it is an equilibrium of the current code:
+    residual within Newton's acceptance and grip within the root search's tolerance
+    (``fe_core.preload.equilibrium_check``). Returns the state, or None (not shipped, switched
+    off by ``grip.shipped_states``, or failing the check: then it is said and the ramp runs)."""
+    src = shipped_preload_path(preset, path)
+    if not config.grip.shipped_states or not src.exists():
+        return None
+    from fe_core.preload import PreloadParams, PreloadState, equilibrium_check
+    try:
+        state = PreloadState.load(src)
+        chk = equilibrium_check(setup or preload_setup(config, mesh), state)
+    except Exception as exc:     # unreadable, or another mesh / contact model: not usable
+        log(f"preload {grip_label(grip_N)} N: shipped state {src.name} not usable ({exc}); "
+            "computing it")
+        return None
+    rtol = PreloadParams().grip_rtol
+    if not (chk["residual_N"] <= chk["tolerance_N"]
+            and abs(chk["grip_force_N"] / grip_N - 1.0) <= rtol):
+        log(f"preload {grip_label(grip_N)} N: shipped state {src.name} is not an equilibrium of "
+            f"the current code (residual {chk['residual_N']:.3g} N, acceptance "
+            f"{chk['tolerance_N']:.3g} N; grip {chk['grip_force_N']:.4f} N, target within "
+            f"{rtol:.1%}); computing it")
+        return None
+    from fingervib.cache import atomic_write_text
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(src.read_bytes())
+    tmp.replace(path)                         # atomic: never a half-written cache entry
+    source = {"source": "shipped", "file": src.name, "residual_N": chk["residual_N"],
+              "tolerance_N": chk["tolerance_N"], "grip_force_N": chk["grip_force_N"],
+              "ramp_wall_time_s": float(state.wall_time_s)}
+    atomic_write_text(_source_path(path), json.dumps(source, indent=1))
+    log(f"preload {grip_label(grip_N)} N: the shipped state, an equilibrium of the current code "
+        f"(residual {chk['residual_N']:.2g} N ≤ {chk['tolerance_N']:.2g} N, grip "
+        f"{chk['grip_force_N']:.3f} N); its ramp took {state.wall_time_s:.0f} s where it was made")
+    return state
+
+
+def preload_source(config: Config, mesh, preset: str, grip_N: float, cache: StageCache) -> dict:
+    """Where the cached state of a grip level came from: ``{"source": "computed"}`` or the
+    shipped file and its equilibrium check (``_serve_shipped_preload``)."""
+    p = _source_path(_preload_path(config, mesh, preset, grip_N, cache))
+    if p.exists():
+        try:
+            return json.loads(p.read_text())
+        except (OSError, ValueError):
+            pass
+    return {"source": "computed"}
+
+
 def _load_preload(path):
     from fe_core.preload import PreloadState
     try:
@@ -312,13 +380,21 @@ def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: Stage
     if path.exists():
         return _load_preload(path)
     _raise_if_unreachable(path, grip_N)
+    setup = None
+    for g in sorted({float(grip_N)} | {float(x) for x in also}):   # shipped states first
+        p = _preload_path(config, mesh, preset, g, cache)
+        if not p.exists() and shipped_preload_path(preset, p).exists() and config.grip.shipped_states:
+            setup = setup or preload_setup(config, mesh)
+            _serve_shipped_preload(config, mesh, preset, p, g, setup)
+    if path.exists():
+        return _load_preload(path)
     levels = sorted({float(grip_N)} | {float(g) for g in also
                                        if not _preload_path(config, mesh, preset, g,
                                                             cache).exists()
                                        and not _unreachable_path(_preload_path(
                                            config, mesh, preset, g, cache)).exists()})
     log(f"preload {', '.join(grip_label(g) for g in levels)} N ({preset}, one flexion ramp) ...")
-    setup = preload_setup(config, mesh)
+    setup = setup or preload_setup(config, mesh)
     stored = {}
 
     def store(g, state):
@@ -442,6 +518,8 @@ def model_factory_for(config: Config, mesh, preset: str, grip_N: float,
         model = linearise(state, mesh, materials, palm, joints, contact)
         model.meta["contact_model"] = "linearised about the moment-driven preload (sticking contact)"
         model.meta.setdefault("summary", {}).update(preload_summary(state),
+                                                    preload_source=preload_source(
+                                                        config, mesh, preset, grip_N, cache),
                                                     **distortion_summary(mesh, state),
                                                     **skin_overclosure_summary(mesh, state))
         return model
@@ -789,7 +867,8 @@ def cli_preload(config: Config, args) -> int:
     for g in grips:
         state = preload_stage(config, mesh, args.preset, g, cache, also=tuple(grips))
         write_preload_outputs(args.out, mesh, state, g, config)
-        entries[grip_label(g)] = preload_summary(state)
+        entries[grip_label(g)] = {**preload_summary(state), "preload_source": preload_source(
+            config, mesh, args.preset, g, cache)}
     merge_summary(Path(args.out) / "summary.json", {"preset": args.preset, "preload": entries})
     log(f"wrote {args.out}/summary.json, preload_<G>N.vtu, contact_pressure_<G>N.png, "
         "log_strain_<G>N.png")

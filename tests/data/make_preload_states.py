@@ -1,11 +1,12 @@
-"""Regenerate the preload states shipped for the tests (``tests/data/preload_coarse``).
+"""Regenerate the coarse preload states shipped with the package
+(``fingervib/preload_states/coarse``; the tests and any coarse preloaded run use them).
 
     OPENBLAS_NUM_THREADS=1 python tests/data/make_preload_states.py [--cache-dir DIR]
 
 Runs the pipeline's preload stage (``fingervib.pipeline.preload_stage``: one flexion ramp to
 15, 30 and 50 N on the coarse preset, the embedded default configuration with the preload on),
 re-checks each state's equilibrium with ``fe_core.preload.equilibrium_check`` and copies it
-here as ``preload_<G>N.npz``. Needed when the coarse mesh (gmsh, ``fe_core.mesh``) or the
+there under its cache name (replacing that level's old file). Needed when the coarse mesh (gmsh, ``fe_core.mesh``) or the
 preload's physics change; tests/fingervib/test_system_preloaded.py says so when it is.
 Measured here (session 7, contact on every P2 skin node, 2 cores shared with another job):
 15 / 30 / 50 N reached after ~280 / 355 / 433 s of ramp, 161 / 197 / 242 Newton iterations,
@@ -36,19 +37,22 @@ def main(argv=None) -> int:
     ap.add_argument("--cache-dir", type=Path, default=HERE.parents[1] / ".cache" / "states")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
-    cfg = config_from_dict({"grip": {"preload": True}})
+    cfg = config_from_dict({"grip": {"preload": True, "shipped_states": False}})
     cache = StageCache(args.cache_dir)
     mesh = pipeline.mesh_stage(cfg, "coarse", args.cache_dir)
     setup = pipeline.preload_setup(cfg, mesh)
-    out = HERE / "preload_coarse"
-    out.mkdir(exist_ok=True)
     for g in GRIPS:
         state = pipeline.preload_stage(cfg, mesh, "coarse", g, cache, also=GRIPS)
         chk = equilibrium_check(setup, state)
         print(f"{g:g} N: grip {state.grip_force_N:.4f} N, residual {chk['residual_N']:.2e} N "
               f"(scale {chk['force_scale_N']:.3g} N), {state.newton_iterations} Newton iterations")
-        shutil.copyfile(pipeline._preload_path(cfg, mesh, "coarse", g, cache),
-                        out / f"preload_{g:g}N.npz")
+        src = pipeline._preload_path(cfg, mesh, "coarse", g, cache)
+        dst = pipeline.shipped_preload_path("coarse", src)
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        for old in dst.parent.glob(f"preload_{g:g}N_*.npz"):
+            if old.name != dst.name:
+                old.unlink()
+        shutil.copyfile(src, dst)
     return 0
 
 

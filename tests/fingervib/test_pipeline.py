@@ -104,3 +104,75 @@ def test_unreachable_grip_is_remembered_and_fails_at_once(sweep_out, tmp_path, c
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "GripNotReachedError" in err and "peaks at 15.9 N" in err and "delete it" in err
     assert sorted(p.name for p in cache_dir.rglob("*") if p.is_file()) == before
+
+
+# ----------------------------------------------------------------------------------------------
+# shipped preload states (fingervib/preload_states): served only after the equilibrium check
+# ----------------------------------------------------------------------------------------------
+
+@pytest.fixture()
+def shipped_15N(sweep_out, tmp_path, monkeypatch):
+    """The shipped coarse 15 N state in a private shipped directory, a fresh cache, the mesh
+    of sweep_out's cache, and a flexion ramp that must not run unless a test allows it."""
+    import shutil
+
+    from fingervib import pipeline
+    from fingervib.cache import StageCache
+    from fingervib.config import config_from_dict
+    cfg = config_from_dict({"grip": {"preload": True}})
+    mesh = pipeline.mesh_stage(cfg, "coarse", sweep_out[2])
+    cache = StageCache(tmp_path / "cache")
+    path = pipeline._preload_path(cfg, mesh, "coarse", 15.0, cache)
+    real = pipeline.shipped_preload_path("coarse", path)
+    assert real.exists(), f"no shipped coarse 15 N state {real.name} for the default config"
+    shipped = tmp_path / "shipped"
+    (shipped / "coarse").mkdir(parents=True)
+    shutil.copyfile(real, shipped / "coarse" / real.name)
+    monkeypatch.setattr(pipeline, "SHIPPED_PRELOAD_DIR", shipped)
+
+    class RampStarted(Exception):
+        pass
+
+    def no_ramp(*a, **k):
+        raise RampStarted("the flexion ramp was started")
+    import fe_core.preload
+    monkeypatch.setattr(fe_core.preload, "preload_to_grips", no_ramp)
+    return cfg, mesh, cache, path, shipped / "coarse" / real.name, RampStarted
+
+
+def test_shipped_state_is_served_after_its_equilibrium_check(shipped_15N):
+    from fingervib import pipeline
+    cfg, mesh, cache, path, src, _ = shipped_15N
+    state = pipeline.preload_stage(cfg, mesh, "coarse", 15.0, cache)
+    assert path.read_bytes() == src.read_bytes()          # the cache holds the shipped file
+    assert abs(state.grip_force_N / 15.0 - 1.0) <= 0.005
+    source = pipeline.preload_source(cfg, mesh, "coarse", 15.0, cache)
+    assert source["source"] == "shipped" and source["file"] == src.name
+    assert source["residual_N"] <= source["tolerance_N"]
+
+
+def test_shipped_state_failing_the_check_is_not_served(shipped_15N, capsys):
+    """A shipped file that is not an equilibrium of the current code (here: its unknowns
+    perturbed by 1 %) is reported with its residual and the ramp runs instead."""
+    import dataclasses
+
+    from fe_core.preload import PreloadState
+    from fingervib import pipeline
+    cfg, mesh, cache, path, src, RampStarted = shipped_15N
+    st = PreloadState.load(src)
+    dataclasses.replace(st, q=np.asarray(st.q) * 1.01).save(src)
+    with pytest.raises(RampStarted):
+        pipeline.preload_stage(cfg, mesh, "coarse", 15.0, cache)
+    err = capsys.readouterr().err
+    assert "not an equilibrium of the current code" in err and "residual" in err
+    assert not path.exists()                                # nothing unverified was cached
+
+
+def test_shipped_states_switched_off_always_ramp(shipped_15N):
+    from fingervib import pipeline
+    from fingervib.config import config_from_dict
+    _, mesh, cache, path, _, RampStarted = shipped_15N
+    cfg = config_from_dict({"grip": {"preload": True, "shipped_states": False}})
+    assert pipeline._preload_path(cfg, mesh, "coarse", 15.0, cache) == path   # same key
+    with pytest.raises(RampStarted):
+        pipeline.preload_stage(cfg, mesh, "coarse", 15.0, cache)

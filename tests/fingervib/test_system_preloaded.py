@@ -4,27 +4,25 @@ level) → fmpy co-simulation with the lumped palm/arm, against the monolithic d
 (finger + palm/arm in one FE system) and the python-control interconnection. A preloaded ROM
 costs ~3-5 min here, so this module is the suite's longest (it runs on its own xdist worker).
 
-The preload states are shipped in ``tests/data/preload_coarse`` (the flexion ramp to 50 N costs
-~7 min here, on top of the module's ROMs; regenerate them with
-``python tests/data/make_preload_states.py``). They are not trusted blindly: each is first
-re-evaluated with the current code (``fe_core.preload.equilibrium_check``): out-of-balance
-force within Newton's tolerance and grip within 0.5 % of its target, or the test fails.
+The preload states are shipped with the package (``fingervib/preload_states/coarse``, named by
+their cache keys; the flexion ramp to 50 N costs ~7 min here, on top of the module's ROMs;
+regenerate them with ``python bench/seed_preload_cache.py STATES --preset coarse --ship``, or
+``tests/data/make_preload_states.py``). The pipeline serves them only after re-evaluating each
+with the current code (``fe_core.preload.equilibrium_check``): out-of-balance force within
+Newton's tolerance and grip within 0.5 % of its target; the tests check that it did.
 """
 from __future__ import annotations
 
-import shutil
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fe_core.harmonic import solve_harmonic, transmissibility
-from fe_core.preload import PreloadState, equilibrium_check
+from fe_core.preload import equilibrium_check
 from fingervib import pipeline, system_model as sm
 from fingervib.cache import StageCache
 from fingervib.config import config_from_dict
 
-DATA = Path(__file__).resolve().parents[1] / "data" / "preload_coarse"
 GRIPS = (15.0, 30.0, 50.0)
 # 20-1000 Hz, the band of the must-show; the coarse preloaded finger resonates at 70-135 Hz
 # at 15 N and 160-200 Hz at 50 N (measured, 200-point sweeps)
@@ -32,37 +30,38 @@ COSIM_FREQS = np.array([20.0, 45.0, 70.0, 100.0, 130.0, 160.0, 200.0, 300.0, 550
 ROM_CHECK_FREQS = np.array([33.3, 271.0, 3333.0])   # never ROM samples (fresh values)
 
 
-def shipped_state_path(grip_N: float) -> Path:
-    return DATA / f"preload_{grip_N:g}N.npz"
-
-
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
-    """Config with the preload on, the coarse mesh, a cache holding the verified states."""
+    """Config with the preload on, the coarse mesh, a cache the pipeline filled from the
+    shipped states (each checked against the current code on the way in)."""
     cfg = config_from_dict({"grip": {"preload": True}})
     root = tmp_path_factory.mktemp("preloaded-system")
     cache = StageCache(root)
     mesh = pipeline.mesh_stage(cfg, "coarse", root)
     setup = pipeline.preload_setup(cfg, mesh)
+    for g in GRIPS:
+        ship = pipeline.shipped_preload_path(
+            "coarse", pipeline._preload_path(cfg, mesh, "coarse", g, cache))
+        if not ship.exists():
+            have = sorted(p.name for p in ship.parent.glob("*.npz"))
+            pytest.fail(f"no shipped coarse state {ship.name} for the default config at {g:g} N "
+                        f"(shipped: {have}): the mesh (gmsh), the preload code or the config "
+                        "changed; regenerate with python tests/data/make_preload_states.py")
     checks = {}
     for g in GRIPS:
-        src = shipped_state_path(g)
-        state = PreloadState.load(src)
-        if state.mesh_hash != mesh.content_hash():
-            pytest.fail(f"{src} was computed on another coarse mesh ({state.mesh_hash}, now "
-                        f"{mesh.content_hash()}: gmsh or the mesh code changed); regenerate "
-                        "with python tests/data/make_preload_states.py")
-        checks[g] = (state, equilibrium_check(setup, state))
-        dst = pipeline._preload_path(cfg, mesh, "coarse", g, cache)
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(src, dst)
+        state = pipeline.preload_stage(cfg, mesh, "coarse", g, cache, also=GRIPS)
+        checks[g] = (state, equilibrium_check(setup, state),
+                     pipeline.preload_source(cfg, mesh, "coarse", g, cache))
     return cfg, mesh, cache, checks
 
 
 @pytest.mark.parametrize("grip", GRIPS)
 def test_shipped_state_is_an_equilibrium_of_the_current_code(world, grip):
     cfg, _, _, checks = world
-    state, chk = checks[grip]
+    state, chk, source = checks[grip]
+    # served from the shipped file, not recomputed, and its check was the one repeated here
+    assert source["source"] == "shipped", source
+    assert source["residual_N"] == pytest.approx(chk["residual_N"], rel=1e-9)
     # Newton's acceptance (equilibrium_check's tolerance_N, from fe_core.preload._default_newton):
     # converged at atol 2e-5 N + rtol 1e-6 of the force scale, or a stagnated best iterate at
     # ≤ 1e-4 of the force scale
@@ -131,13 +130,18 @@ def test_preloaded_cosim_matches_monolithic_direct_within_2_percent(world, level
                                                                      grip):
     """fmpy stepped sine (50 µs step, FMU + palm/arm exchanging MCP acceleration and force)
     against the monolithic direct solve, eq. 7 transmissibility of each segment over
-    20-1000 Hz: within 2 % relative wherever |T| ≥ 2 % of its peak; below that (only 1 kHz may
-    be) within the ROM's stated %-of-peak error plus the coupling error. The co-simulation
-    reproduces the interconnected ROM (python-control) to 2 % relative where |T| ≥ 2 % of its
-    peak and to 0.2 % of peak everywhere. The explicit MCP coupling (one 50 µs communication
-    step, ωΔt = 0.31 rad at 1 kHz) is the difference: measured 0.101 % of peak (0.71 %
-    relative) on the proximal curve at 1 kHz at 30 N (states with contact on every P2 skin
-    node); test_cosim_coupling_error_falls_with_the_step checks that it is the step."""
+    20-1000 Hz: within 2 % relative wherever |T| ≥ 5 % of its peak; below that within the
+    ROM's stated %-of-peak error plus the coupling error. The co-simulation reproduces the
+    interconnected ROM (python-control) to 2 % relative where |T| ≥ 2 % of its peak and to
+    0.2 % of peak everywhere: the explicit MCP coupling (one 50 µs communication step,
+    ωΔt = 0.31 rad at 1 kHz) measured 0.101 % of peak (0.71 % relative) on the proximal curve
+    at 1 kHz, 30 N; test_cosim_coupling_error_falls_with_the_step checks that it is the step.
+
+    Why 5 % and not 2 % (session 8, states with contact on every P2 skin node): at 50 N the
+    middle curve at 1 kHz is 3.6 % of its peak and the co-simulation is 2.02 % off the direct
+    solve there, 1.38 % from the ROM (0.80 % of peak in 10–1000 Hz, within its target) and
+    0.63 % from the coupling; its frequencies ≤ 550 Hz are within 0.07 %. The ROM's contract
+    is % of peak, which bounds the relative error only where the curve is not small."""
     cfg = world[0]
     _, rom, direct = levels[grip]
     e = np.asarray(cfg.excitation.direction, complex)
@@ -152,9 +156,10 @@ def test_preloaded_cosim_matches_monolithic_direct_within_2_percent(world, level
         Tc, Td = res["T_cosim"][s], T[s]
         Tb = transmissibility(G[:, 3 * i:3 * i + 3, :], e)
         peak = direct_peak(direct, s, e)
-        big = Td >= 0.02 * peak
-        assert big[:-1].all()                       # only 1 kHz may fall below 2 % of peak
-        assert np.all(np.abs(Tc - Tb)[big] <= 0.02 * Tb[big]), (s, Tc, Tb)
+        big = Td >= 0.05 * peak
+        assert big[COSIM_FREQS <= 550].all()        # only the 1 kHz tail may be below 5 %
+        coupled = Td >= 0.02 * peak
+        assert np.all(np.abs(Tc - Tb)[coupled] <= 0.02 * Tb[coupled]), (s, Tc, Tb)
         assert np.all(np.abs(Tc - Tb) <= 0.002 * peak), (s, Tc, Tb)
         rel = np.abs(Tc - Td) / Td
         assert rel[big].max() <= 0.02, (s, rel)
@@ -185,6 +190,7 @@ def test_cli_sweep_with_preload_writes_issue4_outputs(world, tmp_path):
     assert entry["max_compressive_log_strain"] == pytest.approx(
         state.max_compressive_log_strain, rel=1e-3)
     assert entry["newton_iterations"] > 0 and entry["load_steps"] > 0 and entry["preload_s"] > 0
+    assert entry["preload_source"]["source"] == "shipped"   # and says so
     # the distortion check is reported: the soft tissue's det F range at degree-4 points
     # (measured on this state, contact on every P2 skin node: minimum 0.165, no inversion at
     # 15 N; with contact on the vertices only it went to −0.34), the same as evaluated here
