@@ -92,8 +92,8 @@ INPUT_GROUPS = ((0, 1, 2), (3, 4, 5))
 FEEDTHROUGH_LAG_HZ = 1.0e6
 BANDS = (("below_10Hz", 0.0, 10.0, None), ("10_1000Hz", 10.0, 1000.0, 1.0),
          ("1_5kHz", 1000.0, 5000.0, 3.0))
-ROM_CODE_VERSION = "system-rom-4"  # 2: 24 validation solves; 3: orders 54-90, 20 VF iterations;
-# 4: errors and fit weights per output and vector input (INPUT_GROUPS)
+ROM_CODE_VERSION = "system-rom-5"  # 2: 24 validation solves; 3: orders 54-90, 20 VF iterations;
+# 4: errors and fit weights per output and vector input (INPUT_GROUPS); 5: 80 initial solves
 
 
 # ----------------------------------------------------------------------------------------------
@@ -228,12 +228,18 @@ def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", 
     HCT discs (FingerGeometry.hct_radius_fraction 0.6) orders ≤ 78 with 12 iterations ended
     at 1.06 % of peak in 10–1000 Hz after three rounds (more solves, n_initial 80: 1.57 %);
     these settings reached 0.98 % / 2.08 % at order 84 in 280 s.
+    Why 80 initial solves (73 log-spaced in 10–5000 Hz, was 62): the co-simulation's 2 %
+    relative check at 1 kHz, where the transmissibility is 4–6 % of its peak. On the coarse
+    P2-contact states at 50 N, 62 gave 0.80 % of peak in 10–1000 Hz but 1.38 / 1.90 % relative
+    (middle / proximal, python-control vs direct) at 1 kHz, and the co-simulation missed 2 %
+    there; 80 gave 0.31 % of peak and 0.33 / 0.19 % at 1 kHz (108 solves instead of 91; 15 N
+    0.17 %, 30 N 0.50 % of peak, ≤ 0.66 % relative at 550–1000 Hz).
     """
     from fe_core.rom import ReducedModel, VectorFittingReductor, curve_peaks
     t0 = time.perf_counter()
     sampler = finger_sampler(split, backend)
     kw = dict(f_min_hz=10.0, f_max_hz=5000.0, low_freqs_hz=(0.05, 0.2, 0.5, 1.0, 2.0, 5.0),
-              n_initial=62, holdout_fractions=(0.2, 0.45, 0.7, 0.9), max_solves=92,
+              n_initial=80, holdout_fractions=(0.2, 0.45, 0.7, 0.9), max_solves=110,
               min_order=54, max_order=90, n_iter=20, bands=BANDS)
     kw.update(reductor_kw)
     red = VectorFittingReductor(sampler, ROM_INPUTS[:6], OUTPUTS, name="finger_fe_rom",

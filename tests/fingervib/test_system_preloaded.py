@@ -130,18 +130,15 @@ def test_preloaded_cosim_matches_monolithic_direct_within_2_percent(world, level
                                                                      grip):
     """fmpy stepped sine (50 µs step, FMU + palm/arm exchanging MCP acceleration and force)
     against the monolithic direct solve, eq. 7 transmissibility of each segment over
-    20-1000 Hz: within 2 % relative wherever |T| ≥ 5 % of its peak; below that within the
+    20-1000 Hz: within 2 % relative wherever |T| ≥ 2 % of its peak; below that within the
     ROM's stated %-of-peak error plus the coupling error. The co-simulation reproduces the
     interconnected ROM (python-control) to 2 % relative where |T| ≥ 2 % of its peak and to
     0.2 % of peak everywhere: the explicit MCP coupling (one 50 µs communication step,
     ωΔt = 0.31 rad at 1 kHz) measured 0.101 % of peak (0.71 % relative) on the proximal curve
     at 1 kHz, 30 N; test_cosim_coupling_error_falls_with_the_step checks that it is the step.
-
-    Why 5 % and not 2 % (session 8, states with contact on every P2 skin node): at 50 N the
-    middle curve at 1 kHz is 3.6 % of its peak and the co-simulation is 2.02 % off the direct
-    solve there, 1.38 % from the ROM (0.80 % of peak in 10–1000 Hz, within its target) and
-    0.63 % from the coupling; its frequencies ≤ 550 Hz are within 0.07 %. The ROM's contract
-    is % of peak, which bounds the relative error only where the curve is not small."""
+    At 1 kHz the curves are 4–6 % of their peaks, so the relative check there needs a ROM
+    better than its %-of-peak contract: with 62 initial ROM solves the 50 N middle curve was
+    2.02 % off (1.38 % ROM + 0.63 % coupling); build_finger_rom's 80 give 0.33 % (ROM)."""
     cfg = world[0]
     _, rom, direct = levels[grip]
     e = np.asarray(cfg.excitation.direction, complex)
@@ -156,10 +153,9 @@ def test_preloaded_cosim_matches_monolithic_direct_within_2_percent(world, level
         Tc, Td = res["T_cosim"][s], T[s]
         Tb = transmissibility(G[:, 3 * i:3 * i + 3, :], e)
         peak = direct_peak(direct, s, e)
-        big = Td >= 0.05 * peak
-        assert big[COSIM_FREQS <= 550].all()        # only the 1 kHz tail may be below 5 %
-        coupled = Td >= 0.02 * peak
-        assert np.all(np.abs(Tc - Tb)[coupled] <= 0.02 * Tb[coupled]), (s, Tc, Tb)
+        big = Td >= 0.02 * peak
+        assert big[:-1].all()                       # only 1 kHz may fall below 2 % of peak
+        assert np.all(np.abs(Tc - Tb)[big] <= 0.02 * Tb[big]), (s, Tc, Tb)
         assert np.all(np.abs(Tc - Tb) <= 0.002 * peak), (s, Tc, Tb)
         rel = np.abs(Tc - Td) / Td
         assert rel[big].max() <= 0.02, (s, rel)
