@@ -20,7 +20,6 @@ already cached are left alone.
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 from pathlib import Path
 
@@ -28,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fe_core.preload import PreloadParams, PreloadState, equilibrium_check  # noqa: E402
 from fingervib import pipeline  # noqa: E402
-from fingervib.cache import StageCache, default_cache_dir  # noqa: E402
+from fingervib.cache import StageCache, atomic_write_bytes, default_cache_dir  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
 
 
@@ -70,20 +69,12 @@ def main(argv=None) -> int:
             continue
         dst = pipeline._preload_path(cfg, mesh, args.preset, level[0], cache)
         if args.ship:
-            ship = pipeline.shipped_preload_path(args.preset, dst)
-            ship.parent.mkdir(parents=True, exist_ok=True)
-            for old in ship.parent.glob(f"preload_{level[0]:g}N_*.npz"):
-                if old.name != ship.name:   # this level for another config/mesh/code: stale
-                    print(f"  replaces {old.name}")
-                    old.unlink()
-            dst = ship
-        if dst.exists() and not args.ship:
+            dst = pipeline.ship_preload_file(path, args.preset, dst)
+        elif dst.exists():
             print(f"{path}: {level[0]:g} N already cached ({dst}); left alone")
             continue
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        tmp = dst.with_suffix(".tmp")
-        shutil.copyfile(path, tmp)
-        tmp.replace(dst)                     # atomic: never a half-written cache entry
+        else:
+            atomic_write_bytes(dst, path.read_bytes())   # never a half-written cache entry
         print(f"{path}: {level[0]:g} N (grip {st.grip_force_N:.3f} N, residual "
               f"{chk['residual_N']:.2g} N ≤ {limit:.2g}) → {dst}")
     return 1 if bad else 0

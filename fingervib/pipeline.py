@@ -283,20 +283,32 @@ def shipped_preload_path(preset: str, preload_path: Path) -> Path:
     return SHIPPED_PRELOAD_DIR / preset / preload_path.name
 
 
-def _serve_shipped_preload(config: Config, mesh, preset: str, path: Path, grip_N: float,
-                           setup=None):
-    """Copy the shipped state of this cache entry (same file name, so the same config, preset,
-    grip, mesh and preload code) into the cache if it is an equilibrium of the current code:
-    residual within Newton's acceptance and grip within the root search's tolerance
-    (``fe_core.preload.equilibrium_check``). Returns the state, or None (not shipped, switched
-    off by ``grip.shipped_states``, or failing the check: then it is said and the ramp runs)."""
+def ship_preload_file(src: Path, preset: str, preload_path: Path) -> Path:
+    """Copy a verified state file ``src`` into the package (``shipped_preload_path``, atomic),
+    removing that grip level's files of other keys (another config, mesh or code: stale)."""
+    from fingervib.cache import atomic_write_bytes
+    dst = shipped_preload_path(preset, preload_path)
+    level = dst.name.rsplit("_", 1)[0]            # preload_<G>N
+    for old in dst.parent.glob(f"{level}_*.npz"):
+        if old.name != dst.name:
+            log(f"ship: {dst.name} replaces {old.name}")
+            old.unlink()
+    atomic_write_bytes(dst, Path(src).read_bytes())
+    return dst
+
+
+def _serve_shipped_preload(config: Config, mesh, preset: str, path: Path, grip_N: float, setup):
+    """Copy the shipped state of this cache entry (``shipped_preload_path``: same file name, so
+    the same config, preset, grip, mesh and preload code; the caller checks that it exists and
+    that ``grip.shipped_states`` is on) into the cache if it is an equilibrium of the current
+    code: residual within Newton's acceptance and grip within the root search's tolerance
+    (``fe_core.preload.equilibrium_check``). Returns the state, or None (failing the check:
+    then it is said and the ramp runs)."""
     src = shipped_preload_path(preset, path)
-    if not config.grip.shipped_states or not src.exists():
-        return None
     from fe_core.preload import PreloadParams, PreloadState, equilibrium_check
     try:
         state = PreloadState.load(src)
-        chk = equilibrium_check(setup or preload_setup(config, mesh), state)
+        chk = equilibrium_check(setup, state)
     except Exception as exc:     # unreadable, or another mesh / contact model: not usable
         log(f"preload {grip_label(grip_N)} N: shipped state {src.name} not usable ({exc}); "
             "computing it")
@@ -309,11 +321,8 @@ def _serve_shipped_preload(config: Config, mesh, preset: str, path: Path, grip_N
             f"{chk['tolerance_N']:.3g} N; grip {chk['grip_force_N']:.4f} N, target within "
             f"{rtol:.1%}); computing it")
         return None
-    from fingervib.cache import atomic_write_text
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_bytes(src.read_bytes())
-    tmp.replace(path)                         # atomic: never a half-written cache entry
+    from fingervib.cache import atomic_write_bytes, atomic_write_text
+    atomic_write_bytes(path, src.read_bytes())   # never a half-written cache entry
     source = {"source": "shipped", "file": src.name, "residual_N": chk["residual_N"],
               "tolerance_N": chk["tolerance_N"], "grip_force_N": chk["grip_force_N"],
               "ramp_wall_time_s": float(state.wall_time_s)}
@@ -381,13 +390,17 @@ def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: Stage
         return _load_preload(path)
     _raise_if_unreachable(path, grip_N)
     setup = None
-    for g in sorted({float(grip_N)} | {float(x) for x in also}):   # shipped states first
-        p = _preload_path(config, mesh, preset, g, cache)
-        if not p.exists() and shipped_preload_path(preset, p).exists() and config.grip.shipped_states:
-            setup = setup or preload_setup(config, mesh)
-            _serve_shipped_preload(config, mesh, preset, p, g, setup)
-    if path.exists():
-        return _load_preload(path)
+    if config.grip.shipped_states:       # shipped states of the missing levels first
+        paths = {g: _preload_path(config, mesh, preset, g, cache)
+                 for g in sorted({float(grip_N)} | {float(x) for x in also})}
+        shipped = {g: p for g, p in paths.items()
+                   if not p.exists() and shipped_preload_path(preset, p).exists()}
+        if shipped:
+            setup = preload_setup(config, mesh)
+            for g, p in shipped.items():
+                _serve_shipped_preload(config, mesh, preset, p, g, setup)
+        if path.exists():
+            return _load_preload(path)
     levels = sorted({float(grip_N)} | {float(g) for g in also
                                        if not _preload_path(config, mesh, preset, g,
                                                             cache).exists()

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import logging
-import shutil
 import sys
 from pathlib import Path
 
@@ -47,12 +46,7 @@ def main(argv=None) -> int:
         print(f"{g:g} N: grip {state.grip_force_N:.4f} N, residual {chk['residual_N']:.2e} N "
               f"(scale {chk['force_scale_N']:.3g} N), {state.newton_iterations} Newton iterations")
         src = pipeline._preload_path(cfg, mesh, "coarse", g, cache)
-        dst = pipeline.shipped_preload_path("coarse", src)
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        for old in dst.parent.glob(f"preload_{g:g}N_*.npz"):
-            if old.name != dst.name:
-                old.unlink()
-        shutil.copyfile(src, dst)
+        pipeline.ship_preload_file(src, "coarse", src)
     return 0
 
 
