@@ -665,7 +665,23 @@ def cli_build_fmu(config: Config, args) -> int:
     return 0
 
 
-COSIM_CHECK_FREQS_HZ = (25.0, 60.0, 150.0, 400.0, 900.0)
+#: the run's co-simulation check (issue 5: within 2 % of the direct solve over 20–1000 Hz),
+#: each at the sweep's grid point nearest to it inside COSIM_CHECK_BAND_HZ
+COSIM_CHECK_FREQS_HZ = (20.0, 60.0, 150.0, 400.0, 1000.0)
+COSIM_CHECK_BAND_HZ = (20.0, 1000.0)
+
+
+def nearest_grid_indices(grid_Hz, wanted_Hz, band_Hz) -> np.ndarray:
+    """Sorted unique indices of the points of ``grid_Hz`` nearest (in log f) to each wanted
+    frequency, among the grid points inside ``band_Hz`` (the grid point nearest to a band edge
+    may lie just outside it: 19.88 Hz for 20 Hz on the default 200-point grid). ValueError if no grid point is inside the band."""
+    grid = np.asarray(grid_Hz, float)
+    inband = np.flatnonzero((grid >= band_Hz[0]) & (grid <= band_Hz[1]))
+    if inband.size == 0:
+        raise ValueError(f"no frequency of the sweep in {band_Hz[0]:g}–{band_Hz[1]:g} Hz for "
+                         "the co-simulation check")
+    return np.unique([int(inband[np.argmin(np.abs(np.log(grid[inband] / f)))])
+                      for f in wanted_Hz])
 
 
 def palm_link_direction(rom) -> np.ndarray:
@@ -691,10 +707,10 @@ def _cosim_entries(config, fmu, sweeps, freqs_check, roms: dict, cache: StageCac
         t0 = time.perf_counter()
         # check at the sweep's own grid points nearest to the wanted frequencies, so the
         # reference is the monolithic direct solve itself, not an interpolation of it
-        idx = np.unique([int(np.argmin(np.abs(np.log(sw.freqs_Hz / f)))) for f in freqs_check])
+        idx = nearest_grid_indices(sw.freqs_Hz, freqs_check, COSIM_CHECK_BAND_HZ)
         f_chk = sw.freqs_Hz[idx]
         direct_T = {s: sw.T[s][idx] for s in SEGMENTS}
-        res = sm.cosim_check(fmu, config, g, direct_T, f_chk,
+        res = sm.cosim_check(fmu, config, g, direct_T, f_chk, f_band=COSIM_CHECK_BAND_HZ,
                              link_direction=palm_link_direction(roms[g]))
         # A relative error is ill-conditioned where |T| is tiny (the default preset's proximal
         # curve at 900 Hz is 0.9 % of its peak: 6 % relative = 0.06 % of peak), so the check

@@ -176,3 +176,19 @@ def test_shipped_states_switched_off_always_ramp(shipped_15N):
     assert pipeline._preload_path(cfg, mesh, "coarse", 15.0, cache) == path   # same key
     with pytest.raises(RampStarted):
         pipeline.preload_stage(cfg, mesh, "coarse", 15.0, cache)
+
+
+def test_cosim_check_points_stay_inside_the_band():
+    from fingervib.pipeline import COSIM_CHECK_BAND_HZ, COSIM_CHECK_FREQS_HZ, nearest_grid_indices
+    # the default 200-point grid: its point nearest to 20 Hz is 19.88 Hz, outside the band
+    grid = np.geomspace(10.0, 5000.0, 200)
+    assert grid[np.argmin(np.abs(grid - 20.0))] == pytest.approx(19.878, abs=1e-3)
+    idx = nearest_grid_indices(grid, COSIM_CHECK_FREQS_HZ, COSIM_CHECK_BAND_HZ)
+    f = grid[idx]
+    assert f.min() >= 20.0 and f.max() <= 1000.0 and f.size == len(COSIM_CHECK_FREQS_HZ)
+    assert f.max() == pytest.approx(1000.0, rel=0.04) and f.min() == pytest.approx(20.0, rel=0.04)
+    # a coarse grid: each wanted frequency maps to its nearest in-band point, duplicates merged
+    np.testing.assert_array_equal(nearest_grid_indices([10, 30, 300, 3000], [20, 25, 1000],
+                                                       (20, 1000)), [1, 2])
+    with pytest.raises(ValueError, match="20–1000 Hz"):
+        nearest_grid_indices([10, 2000], [100], (20, 1000))
