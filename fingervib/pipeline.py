@@ -655,8 +655,6 @@ def _sweeps(config: Config, preset: str, grips, cache: StageCache, mesh, n_freq=
 
 
 def cli_build_fmu(config: Config, args) -> int:
-    from fingervib import system_model as sm
-
     cache = StageCache(_cache_dir(args))
     mesh = mesh_stage(config, args.preset, _cache_dir(args))
     _, stack = rom_stack_stage(config, args.preset, list(config.grip.levels_N), cache, mesh)
@@ -757,8 +755,6 @@ def fmu_in_out(stack: Path, out: Path) -> Path:
 
 
 def cli_cosim(config: Config, args) -> int:
-    from fingervib import system_model as sm
-
     cache = StageCache(_cache_dir(args))
     mesh = mesh_stage(config, args.preset, _cache_dir(args))
     grips = list(config.grip.levels_N)
