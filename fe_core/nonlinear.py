@@ -106,6 +106,19 @@ class NewtonOptions:
     line_search: bool = False
     line_search_after: int = 0
     line_search_backtracks: int = 4
+    # Displacement-correction acceptance (None: off). A step is also converged when |R| is
+    # within max(rtol × force_scale, atol) at two successive iterates and the correction just
+    # applied moved no node by more than this (m; ``problem.correction_size``), in place of
+    # the energy test. Why: a near-singular local mode makes the energy test unreachable.
+    # Measured on the default preset restarted from its 30 N state: |R| fell to 7e-5 N
+    # (tolerance 9e-5 N) in 4 iterations, but the corrections stayed 5–7 µm at one
+    # soft-tissue node beside the nail (a load-controlled tangent eigenvalue of −0.4 N/m
+    # there, ``fe_core.preload.stiffness_modes``): the round-off floor of R drove that mode,
+    # |Δu·R| never fell to 1e-9 of the first, and by the 11th iteration the correction had
+    # grown to 1 mm and inverted elements; every step past 31 N cut back this way. The force
+    # test still holds wherever the stiffness resolves position: 10 µm on a contact node
+    # would leave ~0.02 N of residual.
+    correction_atol: float | None = None
 
 
 @dataclass(frozen=True)
@@ -182,6 +195,8 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
     u = np.array(u0, dtype=float)
     e0 = None
     e_last = None
+    c_last = None                      # largest nodal move of the last correction (m)
+    within_prev = False                # the previous iterate met the force test
     ref = None
     try:
         scale = (float(problem.force_scale(u, load_factor)) if hasattr(problem, "force_scale")
@@ -219,7 +234,20 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         if rn <= opts.atol or (rn <= tol and e_last is not None
                                and e_last <= opts.energy_rtol * e0):
             rec["iterations"] = it
+            rec["force_tolerance"] = tol     # rtol × max(first |R| of the step, force scale)
             return u, rec
+        # the energy test gets one iterate within the force tolerance first: where the tangent
+        # resolves every mode it passes there, and the state is the one it always accepted.
+        # The force tolerance here is relative to the problem's force scale, not to the step's
+        # first residual (a predictor's residual can be far above the forces)
+        tol_c = max(opts.rtol * scale, opts.atol) if scale > 0 else tol
+        if (rn <= tol_c and within_prev and c_last is not None
+                and opts.correction_atol is not None and c_last <= opts.correction_atol):
+            rec["iterations"] = it
+            rec["converged_on"] = "correction"
+            rec["force_tolerance"] = tol_c
+            return u, rec
+        within_prev = rn <= tol_c
         if rn > opts.divergence_factor * ref:
             rec["iterations"] = it
             raise StepFailure(f"residual exploded to {rn:.3g} (scale {ref:.3g})", rec)
@@ -261,6 +289,8 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         R, K = R_new, K_new
         rec["line_search"].append(alpha)
         u = u + alpha * du
+        if opts.correction_atol is not None:
+            c_last = alpha * float(problem.correction_size(du))
     rec["iterations"] = opts.max_iter
     raise StepFailure(f"no convergence in {opts.max_iter} iterations "
                       f"(|R| = {rec['residual_norms'][-1]:.3g}, tol {tol:.3g})", rec)
@@ -493,6 +523,15 @@ class StaticProblem:
     rotations: Any = None
     last_contact_state: Any = field(default=None, repr=False)
     accepted_contact_state: Any = field(default=None, repr=False)  # at the last commit
+    n_displacement: int | None = None  # leading entries of T q that are nodal displacements
+                                       # (3 per node; the rest e.g. element pressures)
+
+    def correction_size(self, dq: np.ndarray) -> float:
+        """Largest nodal displacement (m) of a correction dq of the unknowns (linear part T dq,
+        which is what a Newton correction moves to first order)."""
+        du = self.T @ dq
+        n = len(du) if self.n_displacement is None else self.n_displacement
+        return float(np.sqrt((du[:n].reshape(-1, 3) ** 2).sum(axis=1).max(initial=0.0)))
 
     @property
     def ndof(self) -> int:

@@ -126,7 +126,7 @@ from lumped.params import PalmArmParams
 from . import joints as jt
 from .atomic import atomic_write
 from .finite_rotation import FaceRotations
-from .contact import OPEN, SLIP, STICK, ContactHistory, ContactParams, max_penetration
+from .contact import OPEN, ContactHistory, ContactParams, max_penetration
 from .hyperelastic import (ElementGroup, deformation_gradient, element_group, mean_pressure,
                            n_unknowns)
 from .materials import LinearElastic, MooneyRivlin, long_term_ratio
@@ -189,11 +189,14 @@ def _default_newton() -> NewtonOptions:
     # across the friction regularisation; from such a cycling iterate the line search
     # converged in 16 iterations (α down to 0.1, quadratic in the last five). Always on, it
     # damped ordinary non-monotone touch-down steps to α = 0.1 (NewtonOptions).
+    # Correction acceptance (NewtonOptions.correction_atol, 10 µm: 1 % of the default mesh's
+    # soft elements by the nail, half the contact regularisation): a near-singular soft mode
+    # beside the nail kept the energy test from ever passing past 31 N on the default preset.
     return NewtonOptions(rtol=1e-6, atol=2e-5, energy_rtol=1e-9, initial_step=0.05,
                          max_step=0.2, max_iter=25,
                          min_step=1e-4, tangent_predictor=True, secant_predictor=True,
                          easy_iterations=10, stagnation_rtol=1e-4, stagnation_iterations=6,
-                         line_search=True, line_search_after=3)
+                         line_search=True, line_search_after=3, correction_atol=1e-5)
 
 
 @dataclass(frozen=True)
@@ -667,6 +670,9 @@ class FlexionControl:
     def augment(self, z, lf) -> bool:
         return self.problem.augment(z[:-1], lf)
 
+    def correction_size(self, dz) -> float:
+        return self.problem.correction_size(dz[:-1])
+
     def commit(self, z, lf):
         self.problem.commit(z[:-1], lf)
 
@@ -816,7 +822,7 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
     for j, r in zip(JOINT_ORDER, params.moment_ratio):
         mvec[layout[f"{j}_flex"].start] = r
     prob = GripProblem(groups=groups, T=T, contact=cc, K_lump=K_lump, moment_vector=mvec,
-                       rotations=rot if params.finite_rotations else None)
+                       rotations=rot if params.finite_rotations else None, n_displacement=n_fe)
     node_seg = p2_node_segment(mesh, basis)
     return PreloadSetup(mesh=mesh, materials=dict(materials), palm_arm=palm_arm, joints=joints,
                         contact_layer=layer, params=params, basis=basis, groups=groups, T=T,
@@ -1402,6 +1408,11 @@ def equilibrium_check(setup: PreloadSetup, state: PreloadState) -> dict:
     to), ``tolerance_N`` (the largest residual the setup's Newton accepts at that scale:
     converged, atol + rtol × scale, or a stagnated best iterate, stagnation_rtol × scale) and
     the recomputed ``grip_force_N``. A state from another mesh raises ValueError.
+    (Newton's own energy-test acceptance is rtol × max(the step's first residual, the scale),
+    recorded per step as ``force_tolerance`` in the state's history: after a predictor with a
+    large residual it can exceed ``tolerance_N``. Measured on the tests' small mesh with its
+    strict setup: a 2 N state accepted at |R| 4.2e-5 N against 2.2e-3 N, ``tolerance_N``
+    3.0e-5 N. With the default stagnation acceptance ``tolerance_N`` is 1e-4 × the scale.)
     Does not change the setup's contact history.
     """
     mesh_hash = setup.mesh.content_hash() if hasattr(setup.mesh, "content_hash") else ""

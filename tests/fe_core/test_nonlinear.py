@@ -217,6 +217,48 @@ def test_stagnation_ignores_improvements_below_its_progress_fraction():
     assert rec0["iterations"] == 25                       # every new best counted: max_iter
 
 
+class _SoftModeAtFloor:
+    """A stiff unknown k u₁ = f and a near-singular one t u₂ = 0 (t = 1e-2 N/m) whose residual
+    carries a ±1e-8 N round-off floor the tangent does not see: Newton's correction of u₂ is
+    then ±floor/t = 1e-6 m at every iteration, |R| sits at the floor and |Δu·R| ~ 1e-14 never
+    reaches 1e-16 of the first (the finger's soft mode beside the nail, ``correction_atol``)."""
+    k, f, t, floor = 1.0, 1.0, 1e-2, 1e-8
+
+    def __init__(self):
+        self.calls = 0
+
+    def residual(self, u, lf):
+        self.calls += 1
+        return np.array([self.k * u[0] - lf * self.f,
+                         self.t * u[1] + self.floor * (-1.0) ** self.calls])
+
+    def tangent(self, u, lf):
+        return sp.csr_matrix(np.diag([self.k, self.t]))
+
+    def force_scale(self, u, lf):
+        return 1.0
+
+    def correction_size(self, du):
+        return float(np.abs(du).max())
+
+
+def test_correction_acceptance_converges_where_the_energy_test_cannot():
+    from fe_core.nonlinear import StepFailure
+    base = dict(rtol=1e-6, atol=1e-12, energy_rtol=1e-16, max_iter=25)
+    with pytest.raises(StepFailure, match="no convergence"):      # energy test unreachable
+        newton_solve(_SoftModeAtFloor(), np.zeros(2), 1.0, NewtonOptions(**base))
+    with pytest.raises(StepFailure, match="no convergence"):      # tolerance below the 1 µm
+        newton_solve(_SoftModeAtFloor(), np.zeros(2), 1.0,      # the soft mode moves by
+                     NewtonOptions(**base, correction_atol=1e-7))
+    u, rec = newton_solve(_SoftModeAtFloor(), np.zeros(2), 1.0,
+                          NewtonOptions(**base, correction_atol=1e-5))
+    assert rec["converged_on"] == "correction"
+    assert u[0] == pytest.approx(1.0, abs=1e-12)                  # the stiff unknown is exact
+    assert abs(u[1]) <= 2e-6                                      # the soft one within floor/t
+    assert rec["residual_norms"][-1] <= 1e-6                      # and the force test holds
+    assert rec["iterations"] <= 4
+
+
 class _SlidingPad:
     """A soft spring k u and regularised Coulomb friction F u/√(u² + δ²) against a load f:
     the finger's sliding pad in one unknown. Away from |u| ≲ δ the tangent is ~k, so a full

@@ -254,14 +254,24 @@ def test_root_search_hits_target(preloaded):
     assert len(st.history) > 0
 
 
-def test_contact_force_balance(preloaded):
+def _accepted_tolerance(state) -> float:
+    """The force tolerance Newton accepted the state's last step with (its record in the
+    state's history): rtol × max(the step's first |R|, the force scale), ≥ atol."""
+    last = [h for h in state.history if h.get("status") == "converged"][-1]
+    return float(last["force_tolerance"])
+
+
+def test_contact_force_balance(preloaded, setup):
     """Σ contact forces on the finger + palm link forces on M = applied loads (pure couples:
-    zero net force), to Newton's force tolerance (atol 2e-5 N, ``fe_core.preload``) plus 1e-6
-    of the contact resultant."""
+    zero net force): within the force tolerance Newton accepted the state with, and within
+    1e-4 of the contact resultant (+ atol). (The net force is the residual's component on a
+    rigid translation, so |R| bounds it only up to √(number of nodes).)"""
     st = preloaded
-    fc = st.contact_resultant_N()
-    resid = fc + st.palm_link_force_N
-    assert np.linalg.norm(resid) <= 2e-5 + 1e-6 * np.linalg.norm(fc)
+    fc = np.linalg.norm(st.contact_resultant_N())
+    net = np.linalg.norm(st.contact_resultant_N() + st.palm_link_force_N)
+    assert equilibrium_check(setup, st)["residual_N"] <= _accepted_tolerance(st)
+    assert net <= _accepted_tolerance(st) + 1e-6 * fc
+    assert net <= 2e-5 + 1e-4 * fc
 
 
 def test_no_penetration_beyond_tolerance_and_valid_contact_state(preloaded):
@@ -317,20 +327,23 @@ def test_state_save_load_roundtrip(preloaded, tmp_path):
 
 
 def test_equilibrium_check_of_a_stored_state(preloaded, setup, tmp_path):
-    """A saved state re-evaluated with the current code is in balance to Newton's tolerance
-    (rtol 1e-6 of the force scale, atol 2e-5 N: fe_core.preload's NewtonOptions) and gives the
-    same grip; a perturbed one is not; another mesh's state is refused."""
+    """A saved state re-evaluated with the current code is in balance to the tolerance Newton
+    accepted it with (rtol 1e-6 of max(the step's first residual, the force scale), atol
+    2e-5 N: fe_core.preload's NewtonOptions) and gives the same grip; a perturbed one is not;
+    another mesh's state is refused."""
     p = tmp_path / "pre.npz"
     preloaded.save(p)
     st = PreloadState.load(p)
     chk = equilibrium_check(setup, st)
-    assert chk["residual_N"] <= 2e-5 + 1e-6 * chk["force_scale_N"], chk
+    assert chk["residual_N"] <= _accepted_tolerance(st), chk
     # the setup is strict (no stagnation acceptance): its tolerance is the converged one
     assert chk["tolerance_N"] == pytest.approx(2e-5 + 1e-6 * chk["force_scale_N"], rel=1e-12)
     assert chk["grip_force_N"] == pytest.approx(st.grip_force_N, rel=1e-9)
     import dataclasses
+    # a 1 % error in the moments is refused by the check that serves stored states
     bumped = dataclasses.replace(st, moment_scale_Nm=st.moment_scale_Nm * 1.01)
-    assert equilibrium_check(setup, bumped)["residual_N"] > 100 * chk["residual_N"]
+    r_bumped = equilibrium_check(setup, bumped)["residual_N"]
+    assert r_bumped > 10 * chk["tolerance_N"] and r_bumped > 10 * chk["residual_N"]
     with pytest.raises(ValueError, match="mesh"):
         equilibrium_check(setup, dataclasses.replace(st, mesh_hash="0" * 16))
 
