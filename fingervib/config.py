@@ -84,7 +84,7 @@ HYPERELASTIC_GROUPS = ("soft_distal", "soft_middle", "soft_proximal", "covering"
 class GripConfig:
     levels_N: tuple[float, ...] = (15.0, 30.0, 50.0)
     moment_ratio_dip_pip_mcp: tuple[float, float, float] = (0.3, 1.0, 3.0)
-    preload: bool = False  # true: linearise about the static grip (the paper); false: undeformed pose
+    preload: bool = True  # true: linearise about the static grip (the paper); false: undeformed pose
     # soft-tissue pressure per element in the preload and its linearisation: "constant"
     # (P2–P0) or "linear" (P2–P1disc); see fe_core.hyperelastic
     soft_tissue_pressure: Literal["constant", "linear"] = "constant"
