@@ -672,7 +672,9 @@ COSIM_CHECK_BAND_HZ = (20.0, 1000.0)
 def nearest_grid_indices(grid_Hz, wanted_Hz, band_Hz) -> np.ndarray:
     """Sorted unique indices of the points of ``grid_Hz`` nearest (in log f) to each wanted
     frequency, among the grid points inside ``band_Hz`` (the grid point nearest to a band edge
-    may lie just outside it: 19.88 Hz for 20 Hz on the default 200-point grid). ValueError if no grid point is inside the band."""
+    may lie just outside it: 19.88 Hz for 20 Hz on the default 200-point grid). ValueError if
+    no grid point is inside the band. The check points are therefore all inside
+    ``cosim_check``'s band, which keeps every one of them."""
     grid = np.asarray(grid_Hz, float)
     inband = np.flatnonzero((grid >= band_Hz[0]) & (grid <= band_Hz[1]))
     if inband.size == 0:
@@ -715,10 +717,9 @@ def _cosim_entries(config, fmu, sweeps, freqs_check, roms: dict, cache: StageCac
         # also reports it where |T| ≥ 2 % of the curve's peak (the tests' criterion) and the
         # error as % of the peak (the ROM's own measure).
         peaks = {s: float(np.max(sw.T[s])) for s in SEGMENTS}
-        sel = np.isin(f_chk, res["freqs_hz"])   # the frequencies inside cosim_check's band
         rel_big, pct_peak = {}, {}
         for s in SEGMENTS:
-            tc, td = np.asarray(res["T_cosim"][s]), direct_T[s][sel]
+            tc, td = np.asarray(res["T_cosim"][s]), direct_T[s]
             big = td >= 0.02 * peaks[s]
             rel = np.abs(tc - td) / td
             rel_big[s] = round(float(rel[big].max()), 5) if big.any() else None
@@ -729,7 +730,7 @@ def _cosim_entries(config, fmu, sweeps, freqs_check, roms: dict, cache: StageCac
                   "freqs_Hz": [float(f) for f in res["freqs_hz"]],
                   "converged": bool(np.all(res["converged"])),
                   "T_cosim": {s: [float(x) for x in res["T_cosim"][s]] for s in SEGMENTS},
-                  "T_direct": {s: [float(x) for x in direct_T[s][sel]] for s in SEGMENTS},
+                  "T_direct": {s: [float(x) for x in direct_T[s]] for s in SEGMENTS},
                   "wall_s": round(time.perf_counter() - t0, 2)}
         log(f"co-sim {grip_label(g)} N vs direct (max relative where |T| ≥ 2 % of peak; "
             "max error as % of peak): " + ", ".join(
