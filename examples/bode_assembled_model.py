@@ -21,7 +21,6 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import numpy as np  # noqa: E402
 
 from fingervib import pipeline, system_model as sm  # noqa: E402
 from fingervib.cache import StageCache, default_cache_dir  # noqa: E402

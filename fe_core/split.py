@@ -45,7 +45,7 @@ from typing import Callable
 import numpy as np
 import scipy.sparse as sp
 
-from .linear_model import SecondOrderModel, sequence_of_names
+from .linear_model import SecondOrderModel
 
 ComplexWeight = Callable[[np.ndarray], np.ndarray]
 SEGMENTS = ("distal", "middle", "proximal")

@@ -24,7 +24,6 @@ point values at the communication points; the transmissibility is referred to th
 """
 from __future__ import annotations
 
-import ctypes
 import math
 import shutil
 from dataclasses import dataclass, field

@@ -1,7 +1,6 @@
 """Assembly: patch test, symmetry/definiteness, vol+dev split, mass, Rayleigh, cantilever."""
 import numpy as np
 import pytest
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from skfem import Basis, MeshTet, asm, condense, solve
 from skfem.models.elasticity import linear_elasticity

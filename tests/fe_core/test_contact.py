@@ -249,7 +249,7 @@ def test_friction_stick_then_slip():
     # (2) tangential displacement of the platen well beyond the stick range: slips at μN
     wz0 = uS[3 * top[0] + 2]
     probD, _ = _platen_problem(grp, ndof, top, cc, lambda lf: N, w_z=lambda lf: wz0 + 1.5e-3 * lf)
-    resD = solve_load_path(probD, probD.reduce(uS, 0.0), 0.0, 1.0,
+    solve_load_path(probD, probD.reduce(uS, 0.0), 0.0, 1.0,
                            NewtonOptions(rtol=1e-11, initial_step=0.1, max_step=0.1))
     stD = probD.accepted_contact_state
     act = stD.status != OPEN

@@ -11,7 +11,7 @@ from fe_core.hyperelastic import (ElementInversionError, assemble_internal, cauc
                                   condensed_response, element_group, equilibrium_pressure,
                                   group_response, linear_tangent, lame,
                                   mr_energy, mr_stress, mr_tangent, n_unknowns, svk_energy,
-                                  svk_stress, complex_step_tangent, vol_dU)
+                                  svk_stress, complex_step_tangent)
 from fe_core.materials import LinearElastic, MooneyRivlin
 
 # distal soft tissue of Table 1 with an invented C01 so that every term is exercised, and a

@@ -1,11 +1,10 @@
 """The reduced linear hybrid model (fe_core.model) on a synthetic three-box finger and, once
 fe_core.mesh is available, on the coarse finger mesh."""
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
 import scipy.linalg as la
-import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from skfem import MeshTet
 

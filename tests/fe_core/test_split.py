@@ -1,5 +1,4 @@
 """fe_core.split on the coarse finger: the finger alone + the lumped palm = the monolithic model."""
-from pathlib import Path
 
 import numpy as np
 import pytest

@@ -3,7 +3,6 @@
 The FE tests use the coarse preset and the linear (unpreloaded) finger as the model factory;
 the ROM is built once per session into a cache shared with tests/examples (same basetemp)."""
 import math
-from pathlib import Path
 
 import numpy as np
 import pytest

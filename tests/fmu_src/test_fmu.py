@@ -12,7 +12,6 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import build_fmu
 from fingervib.cosim import CosimError, FingerFmu
-from fmpy.fmi1 import FMICallException
 from fmpy.validation import validate_fmu
 from fmu_src import romdata
 from fmu_src.stepper import GripStepper

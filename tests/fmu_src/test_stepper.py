@@ -8,7 +8,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from fmu_src import romdata
 from fmu_src.stepper import (GripOutOfRangeError, GripStepper, LtiStepper, StepperInputError,
-                             pin_blas_threads, zoh)
+                             pin_blas_threads)
 from tests.fmu_src.synthetic_rom import chain_model, write_synthetic_stack
 
 
