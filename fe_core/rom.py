@@ -670,7 +670,8 @@ class VectorFittingReductor:
     ``sampler(f_hz) -> (p, m)`` complex: the direct FE solve, per unit handle acceleration (see
     the module docstring; wrap displacement solvers with :func:`per_acceleration_sampler`).
     ``sampler(0.0)`` must return the static (DC) values; NaN entries leave a curve
-    unconstrained at DC.
+    unconstrained at DC. A sampler with a ``prefetch(freqs)`` attribute is first handed the
+    initial design (fit + hold-out frequencies) so it can solve them as one batch.
 
     Parameters: ``f_min_hz``/``f_max_hz`` the log-spaced fitting range, ``low_freqs_hz`` extra
     solves below it, ``n_initial`` initial solves (static + low + log grid), ``holdout_fractions``
@@ -787,6 +788,9 @@ class VectorFittingReductor:
         grid = log_grid(self.f_min_hz, self.f_max_hz, n_log)
         f_hold = list(holdout_frequencies(grid, self.holdout_fractions))
         f_fit = sorted({0.0, *self.low_freqs_hz, *grid})
+        prefetch = getattr(self.sampler, "prefetch", None)
+        if prefetch is not None:  # the initial design is known: let the sampler batch it
+            prefetch(sorted(set(f_fit) | set(f_hold)))
         dc = self._sample(0.0)
         targets = self._targets()
         while True:

@@ -39,6 +39,7 @@ velocity), so the split and the monolithic model have identical responses (teste
 """
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -127,15 +128,81 @@ class SplitFingerModel:
 
     def response(self, f_hz: float, backend: str = "auto") -> np.ndarray:
         """Direct solve: all outputs (p, 6) per unit input displacement at ``f_hz`` (f = 0: the
-        static solve). One factorisation for the six inputs."""
-        from .solvers import factorize
-        w = 2 * np.pi * float(f_hz)
+        static solve). One factorisation for the six inputs.
+
+        The solver is kept between calls (per model and backend) so PARDISO reuses its
+        symbolic analysis, as a sweep does: Z(ω) has one sparsity pattern at every frequency.
+        Why: the ROM asks for ~110 frequencies one by one, and on the 62k-DOF default finger a
+        fresh analysis is a large share of each solve. :meth:`release_solver` frees it."""
+        from .harmonic import _SweepSolver
+        from .solvers import factorize, resolve_backend
+        name = resolve_backend(backend)
         m = self.model
-        U = factorize(m.dynamic_matrix(w), backend).solve(m.rhs(w))
-        U = np.asarray(U).reshape(m.n_dof, m.n_inputs)
-        Y = m.Cp @ U
-        F = self.forces(w, U, np.eye(m.n_inputs))
+        if float(f_hz) == 0.0:
+            # the static matrix (no mass, no damping; stiff bone on soft links) by its own
+            # general factorisation: the complex-symmetric LDLᵀ of the sweep solver left ~1e-8
+            # errors in the rigid-body DC response (coarse finger), this one is exact to round-off
+            U = np.asarray(factorize(m.dynamic_matrix(0.0), name).solve(m.rhs(0.0)))
+            U = U.reshape(m.n_dof, m.n_inputs)
+            return np.vstack([m.Cp @ U, self.forces(0.0, U, np.eye(m.n_inputs))])
+        sol = _SOLVERS.get(self)
+        if sol is None or sol.name != name:
+            if sol is not None:
+                sol.free()
+            sol = _SOLVERS[self] = _SweepSolver(m, name)
+        Y, U, _, _ = sol.solve(float(f_hz), True)
+        F = self.forces(2 * np.pi * float(f_hz), U, np.eye(m.n_inputs))
         return np.vstack([Y, F])
+
+    def release_solver(self) -> None:
+        """Free the factorisation :meth:`response` keeps (memory of one factor)."""
+        sol = _SOLVERS.pop(self, None)
+        if sol is not None:
+            sol.free()
+
+    def responses(self, freqs_hz, backend: str = "auto", workers: int = 1) -> np.ndarray:
+        """:meth:`response` at each of ``freqs_hz``: (k, p, 6). ``workers`` > 1 splits the
+        frequencies over that many spawned processes (one MKL thread each, as
+        ``fe_core.harmonic.solve_harmonic`` does); each frequency's solve is the same
+        computation either way (tested)."""
+        freqs = [float(f) for f in np.atleast_1d(np.asarray(freqs_hz, float))]
+        if int(workers) < 1:
+            raise ValueError(f"workers = {workers} must be ≥ 1")
+        workers = int(min(workers, max(1, len(freqs) // 2)))
+        if workers == 1:
+            out = [self.response(f, backend) for f in freqs]
+            return np.stack(out) if out else np.zeros((0, len(self.output_names), self.model.n_inputs), complex)
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        from .solvers import resolve_backend
+        name = resolve_backend(backend)
+        # contiguous blocks, two per worker: neighbouring frequencies share a process
+        blocks = [b for b in np.array_split(np.arange(len(freqs)), 2 * workers) if b.size]
+        res: dict[int, np.ndarray] = {}
+        with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                                 initializer=_split_worker_init, initargs=(self, name)) as ex:
+            futs = [ex.submit(_split_worker_solve, [(int(k), freqs[k]) for k in b]) for b in blocks]
+            for fu in futs:
+                res.update(fu.result())
+        return np.stack([res[k] for k in range(len(freqs))])
+
+
+# Kept solvers of SplitFingerModel.response, per model (the dataclass is frozen; identity-hashed).
+_SOLVERS: "weakref.WeakKeyDictionary[SplitFingerModel, object]" = weakref.WeakKeyDictionary()
+_SPLIT_WORKER: dict = {}
+
+
+def _split_worker_init(split: "SplitFingerModel", name: str) -> None:
+    # one MKL/BLAS thread per worker: the workers are the parallelism (set before MKL loads)
+    import os
+    os.environ["MKL_NUM_THREADS"] = "1"
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    _SPLIT_WORKER["split"], _SPLIT_WORKER["name"] = split, name
+
+
+def _split_worker_solve(tasks):
+    s, name = _SPLIT_WORKER["split"], _SPLIT_WORKER["name"]
+    return {k: s.response(f, name) for k, f in tasks}
 
 
 def _sub(A, rows, cols) -> sp.csr_matrix:

@@ -105,13 +105,23 @@ def force_weight_coeffs(weight_hz: Sequence[float] = FORCE_WEIGHT_HZ) -> np.ndar
 
 
 def finger_sampler(split, backend: str = "auto",
-                   weight_hz: Sequence[float] = FORCE_WEIGHT_HZ) -> Callable[[float], np.ndarray]:
+                   weight_hz: Sequence[float] = FORCE_WEIGHT_HZ,
+                   workers: int = 1) -> Callable[[float], np.ndarray]:
     """f (Hz) ↦ the fitted quantity (13, 6): motion rows T (displacement per displacement),
     force rows H_F / π(2πif). One direct solve of the split finger per new frequency (memoised;
-    ``sampler.samples`` holds the raw per-displacement responses)."""
+    ``sampler.samples`` holds the raw per-displacement responses).
+
+    ``sampler.prefetch(freqs)`` solves the new ones among ``freqs`` as one batch over
+    ``workers`` processes (``SplitFingerModel.responses``): the reductor's initial design and
+    each validation round are known in advance, only the adaptive solves come one by one."""
     coeffs = force_weight_coeffs(weight_hz)
     cache: dict[float, np.ndarray] = {}
     nm = len(split.model.output_names)
+
+    def prefetch(freqs) -> None:
+        new = sorted({float(f) for f in freqs} - set(cache))
+        if new:
+            cache.update(zip(new, split.responses(new, backend, workers)))
 
     def sample(f_hz: float) -> np.ndarray:
         f = float(f_hz)
@@ -121,6 +131,7 @@ def finger_sampler(split, backend: str = "auto",
         H[nm:] /= np.polyval(coeffs, 2j * np.pi * f)
         return H
     sample.samples = cache
+    sample.prefetch = prefetch
     return sample
 
 
@@ -210,7 +221,7 @@ def _fresh_frequencies(taken: np.ndarray, n: int, shift: int = 0) -> np.ndarray:
 
 def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", *,
                      n_validation: int = 24, max_rounds: int = 3, verbose: bool = False,
-                     **reductor_kw):
+                     workers: int = 1, **reductor_kw):
     """Fit the finger FMU's ROM of a split model (module docstring) and state its errors.
 
     Returns a ``fe_core.rom.ReducedModel`` with inputs ``ROM_INPUTS``, outputs ``OUTPUTS``;
@@ -236,7 +247,7 @@ def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", 
     """
     from fe_core.rom import ReducedModel, VectorFittingReductor, curve_peaks
     t0 = time.perf_counter()
-    sampler = finger_sampler(split, backend)
+    sampler = finger_sampler(split, backend, workers=workers)
     kw = dict(f_min_hz=10.0, f_max_hz=5000.0, low_freqs_hz=(0.05, 0.2, 0.5, 1.0, 2.0, 5.0),
               n_initial=80, holdout_fractions=(0.2, 0.45, 0.7, 0.9), max_solves=110,
               min_order=54, max_order=90, n_iter=20, bands=BANDS)
@@ -254,8 +265,7 @@ def build_finger_rom(split, grip_N: float | None = None, backend: str = "auto", 
     for rnd in range(max_rounds):
         taken = np.array(sorted(sampler.samples))
         f_val = _fresh_frequencies(taken, n_validation, shift=rnd)
-        for f in f_val:
-            sampler(f)
+        sampler.prefetch(f_val)
         H_val = np.stack([sampler.samples[float(f)] for f in f_val])
         G_ref = per_acceleration_direct(H_val, f_val)
         A, B, C, D = assemble_fmu_matrices(fit_A, fit_B, fit_C)
@@ -360,7 +370,14 @@ def rom_stage(config, preset: str, grip_N: float, cache: StageCache, model_facto
         return _rom_from_arrays(*hit)
     model = model_factory()
     split = split_finger_model(model, config.palm_arm.mass_kg)
-    rom = build_finger_rom(split, float(grip_N), backend, verbose=verbose, **reductor_kw)
+    from fe_core.harmonic import default_workers
+    # workers change where each solve runs, not its result: not part of the key
+    workers = config.solver.workers or default_workers()
+    try:
+        rom = build_finger_rom(split, float(grip_N), backend, verbose=verbose, workers=workers,
+                               **reductor_kw)
+    finally:
+        split.release_solver()
     meta = dict(rom.meta)
     meta["palm_point_m"] = [float(x) for x in split.palm_point]
     meta["n_dof"] = int(split.model.n_dof)

@@ -363,3 +363,31 @@ def test_reductor_from_second_order_model_fits_transmissibility(chain, dense):
     true = err.reshape(err.shape[0], -1).max(axis=1)
     assert model.converged and true[1] <= 1.0 and true[2] <= 3.0
     assert np.allclose(model.dc_gain(), np.tile(np.eye(3), (3, 1)), rtol=0, atol=1e-12)
+
+
+def test_prefetching_sampler_gets_the_initial_design_and_changes_nothing(reduced, chain):
+    """A sampler with ``prefetch`` is handed the initial fit + hold-out frequencies at once
+    (so it can batch them), is then only asked for frequencies it was not given, and the model
+    equals the one fitted without prefetching."""
+    _, ref_model, _ = reduced
+    batches, cache, asked = [], {}, []
+
+    def sampler(f):
+        if f not in cache:
+            asked.append(f)
+            cache[f] = chain.response(f)
+        return cache[f]
+
+    def prefetch(freqs):
+        batches.append(list(freqs))
+        cache.update({f: chain.response(f) for f in freqs})
+    sampler.prefetch = prefetch
+    red = rom.VectorFittingReductor(sampler, chain.input_names, chain.output_names,
+                                    name="chain_rom", grip_force_N=30.0, meta={"case": "chain"})
+    model = red.reduce()
+    assert len(batches) == 1 and 0.0 in batches[0]
+    assert len(batches[0]) == red.n_initial + len(red.holdout_fractions)
+    assert not set(asked) & set(batches[0])
+    assert model.n_solves == ref_model.n_solves == len(batches[0]) + len(asked)
+    np.testing.assert_array_equal(model.A, ref_model.A)
+    np.testing.assert_array_equal(model.C, ref_model.C)

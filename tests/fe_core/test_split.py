@@ -78,4 +78,36 @@ def test_split_model_runs_through_solve_harmonic(models):
     """PrescribedMotionModel is a SecondOrderModel: the harmonic sweep code takes it as is."""
     _, _, sp_ = models
     fr = solve_harmonic(sp_.model, [FREQS[1]], progress=False)
-    np.testing.assert_allclose(fr.Y[0], sp_.response(FREQS[1])[:9], rtol=1e-9, atol=1e-12)
+    # to round-off, which is ~1e-8 here (see the next test)
+    Y = fr.Y[0]
+    np.testing.assert_allclose(Y, sp_.response(FREQS[1])[:9], rtol=0, atol=1e-6 * np.abs(Y).max())
+
+
+def test_kept_solver_and_worker_batch_equal_fresh_solves(models):
+    """response() keeps its factorisation between frequencies (PARDISO analysis reuse) and
+    responses(workers=2) solves in spawned processes: both equal a fresh general (LU)
+    factorisation of Z(ω) at each frequency, to round-off. Round-off is ~1e-8 of an entry
+    here, not 1e-15: Z couples 17.5 GPa bone to kPa soft tissue, the kept solver uses the
+    complex-symmetric LDLᵀ, and MKL's results vary with memory alignment (measured on the
+    coarse finger: 3.7e-9 and 2.4e-8 at 55 Hz in two runs, 8.5e-8 for the static solve in a
+    worker). 1e-6 is far below anything the ROM resolves (1e-3) and far above round-off, and
+    any wrong frequency, weight or right-hand side is an O(1) difference."""
+    _, _, sp_ = models
+    m = sp_.model
+
+    def fresh(f):
+        w = 2 * np.pi * f
+        U = np.asarray(factorize(m.dynamic_matrix(w)).solve(m.rhs(w))).reshape(m.n_dof, m.n_inputs)
+        return np.vstack([m.Cp @ U, sp_.forces(w, U, np.eye(m.n_inputs))])
+
+    freqs = (0.0, 55.0, 610.0, 2400.0)
+    ref = np.stack([fresh(f) for f in freqs])
+    scale = np.abs(ref).max(axis=0, keepdims=True)  # per entry over the frequencies
+    kept = np.stack([sp_.response(f) for f in freqs])  # one solver, refactorised
+    np.testing.assert_allclose(kept / scale, ref / scale, rtol=0, atol=1e-6)
+    batch = sp_.responses(freqs, workers=2)
+    np.testing.assert_allclose(batch / scale, ref / scale, rtol=0, atol=1e-6)
+    sp_.release_solver()
+    np.testing.assert_allclose(sp_.response(freqs[2]) / scale[0], ref[2] / scale[0], rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="workers = 0"):
+        sp_.responses(freqs, workers=0)
