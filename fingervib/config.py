@@ -111,7 +111,7 @@ class FrequencyConfig:
 @dataclass(frozen=True)
 class SolverConfig:
     backend: Literal["auto", "superlu", "pardiso"] = "auto"
-    workers: int = 0   # sweep processes; 0: one per core (at most 2)
+    workers: int = 0   # sweep and ROM-batch processes; 0: one per core (at most 2)
 
 
 @dataclass(frozen=True)
