@@ -75,6 +75,11 @@ class SweepResult:
         return {"freqs_Hz": self.freqs_Hz, "Y": self.Y, "nodal_fields": self.nodal_fields}
 
 
+#: Above this many DOF the sweep warns when it has to use SuperLU (the coarse preset, 21k,
+#: stays quiet: its SuperLU run is slow but finishes).
+SUPERLU_WARN_DOF = 30_000
+
+
 def sweep_stage(config: Config, preset: str, grip_N: float, cache: StageCache, mesh,
                 model_factory, n_points: int | None = None, progress: bool = True) -> SweepResult:
     """Direct harmonic sweep of the model at one grip level, then the fields at each segment's
@@ -95,7 +100,12 @@ def sweep_stage(config: Config, preset: str, grip_N: float, cache: StageCache, m
     model = model_factory()
     t_model = time.perf_counter() - t0
     from fe_core.harmonic import default_workers
+    from fe_core.solvers import resolve_backend
     workers = config.solver.workers or default_workers()
+    if resolve_backend(config.solver.backend) == "superlu" and model.n_dof > SUPERLU_WARN_DOF:
+        log(f"warning: solving {model.n_dof} DOF with SciPy SuperLU (MKL PARDISO not found): "
+            f"85-236x slower per solve than PARDISO in bench/bench_harmonic.py on this project's "
+            f"meshes; install the fast extra (pip install \".[fast]\") for this preset")
     fr = solve_harmonic(model, freqs, backend=config.solver.backend, progress=progress,
                         workers=workers)
     e = np.asarray(config.excitation.direction, complex)

@@ -192,3 +192,38 @@ def test_cosim_check_points_stay_inside_the_band():
                                                        (20, 1000)), [1, 2])
     with pytest.raises(ValueError, match="20–1000 Hz"):
         nearest_grid_indices([10, 2000], [100], (20, 1000))
+
+
+def test_sweep_warns_before_a_large_superlu_solve(tmp_path, monkeypatch, capsys):
+    """Without PARDISO a default-preset sweep takes days: the sweep says so, with the DOF count
+    and the fix, before it starts (the solve itself is stubbed out here)."""
+    import dataclasses
+    import fe_core.harmonic
+    from fingervib import pipeline
+    from fingervib.cache import StageCache
+    from fingervib.config import load_config
+
+    class Stop(Exception):
+        pass
+
+    def no_solve(*a, **k):
+        raise Stop
+    monkeypatch.setattr(fe_core.harmonic, "solve_harmonic", no_solve)
+    cfg = load_config()
+    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, backend="superlu"))
+
+    class Mesh:
+        def content_hash(self):
+            return "stub"
+
+    class Model:
+        n_dof = pipeline.SUPERLU_WARN_DOF + 1
+
+    for n_dof, warned in ((pipeline.SUPERLU_WARN_DOF + 1, True), (pipeline.SUPERLU_WARN_DOF, False)):
+        Model.n_dof = n_dof
+        with pytest.raises(Stop):
+            pipeline.sweep_stage(cfg, "default", 30.0, StageCache(tmp_path), Mesh(), Model,
+                                 n_points=3, progress=False)
+        err = capsys.readouterr().err
+        assert (f"{n_dof} DOF with SciPy SuperLU" in err) is warned
+        assert ('pip install ".[fast]"' in err) is warned
