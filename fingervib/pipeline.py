@@ -104,8 +104,9 @@ def sweep_stage(config: Config, preset: str, grip_N: float, cache: StageCache, m
     workers = config.solver.workers or default_workers()
     if resolve_backend(config.solver.backend) == "superlu" and model.n_dof > SUPERLU_WARN_DOF:
         log(f"warning: solving {model.n_dof} DOF with SciPy SuperLU (MKL PARDISO not found): "
-            f"85-236x slower per solve than PARDISO in bench/bench_harmonic.py on this project's "
-            f"meshes; install the fast extra (pip install \".[fast]\") for this preset")
+            f"one solve of the default preset (62k DOF) took 189 s and 10 GB per process on a "
+            f"2-core machine, PARDISO 7.7 s and 1.9 GB; install the fast extra "
+            f"(pip install \".[fast]\") for this preset")
     fr = solve_harmonic(model, freqs, backend=config.solver.backend, progress=progress,
                         workers=workers)
     e = np.asarray(config.excitation.direction, complex)
