@@ -176,6 +176,9 @@ class SplitFingerModel:
         from concurrent.futures import ProcessPoolExecutor
         from .solvers import resolve_backend
         name = resolve_backend(backend)
+        # the workers hold their own factors: free this process's before they start (on the
+        # fine preset a factor is several GB)
+        self.release_solver()
         # contiguous blocks, two per worker: neighbouring frequencies share a process
         blocks = [b for b in np.array_split(np.arange(len(freqs)), 2 * workers) if b.size]
         res: dict[int, np.ndarray] = {}
