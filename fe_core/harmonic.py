@@ -104,12 +104,16 @@ class _SweepSolver:
 _WORKER: dict = {}
 
 
-def _worker_init(model, name):
-    # one MKL/BLAS thread per worker process: the workers are the parallelism (set before
-    # MKL is first loaded in this freshly spawned interpreter)
+def pin_worker_threads() -> None:
+    """One MKL/BLAS thread in a spawned solve worker: the workers are the parallelism. Call
+    first in the worker's initializer, before MKL is loaded in the fresh interpreter."""
     import os
     os.environ["MKL_NUM_THREADS"] = "1"
     os.environ["OPENBLAS_NUM_THREADS"] = "1"
+
+
+def _worker_init(model, name):
+    pin_worker_threads()
     _WORKER["solver"] = _SweepSolver(model, name)
 
 

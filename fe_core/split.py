@@ -139,9 +139,11 @@ class SplitFingerModel:
         name = resolve_backend(backend)
         m = self.model
         if float(f_hz) == 0.0:
-            # the static matrix (no mass, no damping; stiff bone on soft links) by its own
-            # general factorisation: the complex-symmetric LDLᵀ of the sweep solver left ~1e-8
-            # errors in the rigid-body DC response (coarse finger), this one is exact to round-off
+            # the static matrix (no mass, no damping; stiff bone on soft links) by the general
+            # factorisation of Z(0) this method always used: through the sweep solver (its
+            # padded pattern, LDLᵀ) the rigid-body DC entries were up to 2.7e-8 off (T =
+            # 0.99999999 for 1, coarse finger), this way they are 1 to 1e-16, and the ROM's
+            # DC constraint stays what it was
             U = np.asarray(factorize(m.dynamic_matrix(0.0), name).solve(m.rhs(0.0)))
             U = U.reshape(m.n_dof, m.n_inputs)
             return np.vstack([m.Cp @ U, self.forces(0.0, U, np.eye(m.n_inputs))])
@@ -196,10 +198,8 @@ _SPLIT_WORKER: dict = {}
 
 
 def _split_worker_init(split: "SplitFingerModel", name: str) -> None:
-    # one MKL/BLAS thread per worker: the workers are the parallelism (set before MKL loads)
-    import os
-    os.environ["MKL_NUM_THREADS"] = "1"
-    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    from .harmonic import pin_worker_threads
+    pin_worker_threads()
     _SPLIT_WORKER["split"], _SPLIT_WORKER["name"] = split, name
 
 
