@@ -17,6 +17,7 @@ be re-validated against direct solves as ``build_finger_rom`` does.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import sys
 from pathlib import Path
@@ -26,18 +27,9 @@ import scipy.linalg as sl
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fe_core.rom import curve_peaks  # noqa: E402
+from fe_core.rom import UnstableModelError, curve_peaks  # noqa: E402
 from fingervib import system_model as sm  # noqa: E402
 from fingervib.cache import default_cache_dir  # noqa: E402
-
-
-def fmu_response(A, B, C, D, f_hz) -> np.ndarray:
-    """(K, p, 6) FMU transfer functions (per acceleration) of stored-ROM matrices [u, v, a]."""
-    s = 2j * np.pi * np.asarray(f_hz, float)
-    lam, V = np.linalg.eig(A)
-    H = np.einsum("pk,fk,km->fpm", C @ V, 1.0 / (s[:, None] - lam[None]), np.linalg.solve(V, B)) + D[None]
-    m = H.shape[2] // 3
-    return H[:, :, :m] / (s**2)[:, None, None] + H[:, :, m:2 * m] / s[:, None, None] + H[:, :, 2 * m:]
 
 
 def fitted_realisation(A_t, C_t, B_t, m: int = 6, n_motion: int = 9):
@@ -88,22 +80,25 @@ def main(argv=None) -> int:
         meta = json.loads(npz.with_suffix(".json").read_text())
         rom = sm._rom_from_arrays(dict(np.load(npz)), meta)
         A, B, C = fitted_realisation(rom.A, rom.C, rom.B)
-        G = fmu_response(rom.A, rom.B, rom.C, rom.D, f)
+
+        def fmu_of(Ar, Br, Cr):  # the FMU's transfer functions of a fitted realisation
+            At, Bt, Ct, Dt = sm.assemble_fmu_matrices(Ar, Br, Cr)
+            return sm.fmu_transfer(dataclasses.replace(rom, A=At, B=Bt, C=Ct, D=Dt), f)
+        G = sm.fmu_transfer(rom, f)
         peaks = curve_peaks(G, sm.INPUT_GROUPS)
-        G_re = fmu_response(*sm.assemble_fmu_matrices(A, B, C), f)
-        re_err = np.max(np.abs(G_re - G) / peaks) * 100
+        re_err = np.max(np.abs(fmu_of(A, B, C) - G) / peaks) * 100
         lam, V = np.linalg.eig(A)
         H = np.einsum("pk,fk,km->fpm", C @ V, 1.0 / (2j * np.pi * f[:, None] - lam[None]),
                       np.linalg.solve(V, B))
         w = 1.0 / np.abs(H).max(axis=(0, 2))
         cells = []
         for r in args.orders:
-            Ar, Br, Cr = balanced_truncation(A, B, C, r, w)
-            if np.max(np.linalg.eigvals(Ar).real) >= 0:
+            try:
+                Gr = fmu_of(*balanced_truncation(A, B, C, r, w))
+            except UnstableModelError:
                 cells.append(f"{'unstable':>13}")
                 continue
-            e = np.max(np.abs(fmu_response(*sm.assemble_fmu_matrices(Ar, Br, Cr), f) - G) / peaks,
-                       axis=(1, 2)) * 100
+            e = np.max(np.abs(Gr - G) / peaks, axis=(1, 2)) * 100
             cells.append(f"{e[band].max():>6.2f}/{e[~band].max():<6.2f}")
         err = rom.error_pct
         print(f"{rom.grip_force_N:>7g} {meta.get('preset', '?'):>8} {rom.n_states:>7} "
