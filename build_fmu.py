@@ -1,6 +1,8 @@
-"""Build ``FingerFE.fmu`` (FMI 2.0 co-simulation, pythonfmu) from a ROM stack.
+"""Build ``FingerFE.fmu`` (FMI 2.0 co-simulation, pythonfmu) from a ROM stack, or with
+``--native`` ``FingerFE_native.fmu`` (the same model in plain C, compiled with gcc: no Python
+needed at run time).
 
-    python build_fmu.py [--rom FILE.npz] [--out DIR]
+    python build_fmu.py [--rom FILE.npz] [--out DIR] [--native]
 
 Without ``--rom`` the ROM stack produced by ``fingervib run`` is used
 (``fmu_src.romdata.default_rom_path()``). There is deliberately no built-in fallback model: an
@@ -11,6 +13,9 @@ The FMU's ``resources/`` holds the slave script ``fingervib_fingerfe_slave.py``,
 ``fingervib_fingerfe_rt`` (copies of ``fmu_src/stepper.py`` and ``fmu_src/romdata.py``; the
 unique names avoid collisions between pythonfmu FMUs sharing one interpreter) and the ROM as
 ``fingerfe_rom.npz``. State get/set and serialisation are declared supported.
+
+The native FMU (``fmu_src.native_fmu``) has the same variables and behaviour; its
+``binaries/`` hold this platform's library, its ``sources/`` the C source for other platforms.
 """
 from __future__ import annotations
 
@@ -33,8 +38,8 @@ class BuildError(RuntimeError):
     """The FMU cannot be built (no ROM, invalid ROM, builder failure)."""
 
 
-def build_fmu(rom: str | Path | None = None, out: str | Path = ".") -> Path:
-    """Build ``FingerFE.fmu`` into ``out`` from the ROM stack ``rom`` and return its path."""
+def _load_stack(rom):
+    """(path, RomStack) of ``rom`` or of the default ROM; BuildError with instructions if absent."""
     if rom is None:
         rom = default_rom_path()
         if not Path(rom).is_file():
@@ -48,7 +53,29 @@ def build_fmu(rom: str | Path | None = None, out: str | Path = ".") -> Path:
         stack = load_rom_stack(rom)  # fail here with the contract's message, not inside the builder
     except RomDataError as exc:
         raise BuildError(f"invalid ROM stack: {exc}") from exc
+    return rom, stack
 
+
+def build_native_fmu(rom: str | Path | None = None, out: str | Path = ".") -> Path:
+    """Build ``FingerFE_native.fmu`` (plain C, gcc) into ``out`` and return its path."""
+    from fmu_src.native_fmu import NativeBuildError, build_native_fmu as _build
+
+    rom, stack = _load_stack(rom)
+    try:
+        fmu = _build(stack, out)
+    except NativeBuildError as exc:
+        raise BuildError(str(exc)) from exc
+    print(f"built {fmu} from {rom} ({stack.n_levels} grip levels "
+          f"{stack.grip_range_N[0]:g}-{stack.grip_range_N[1]:g} N, native C)")
+    return fmu
+
+
+def build_fmu(rom: str | Path | None = None, out: str | Path = ".", native: bool = False) -> Path:
+    """Build ``FingerFE.fmu`` (or with ``native`` ``FingerFE_native.fmu``) into ``out`` from the
+    ROM stack ``rom`` and return its path."""
+    if native:
+        return build_native_fmu(rom, out)
+    rom, stack = _load_stack(rom)
     from pythonfmu import FmuBuilder
 
     out = Path(out)
@@ -91,9 +118,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--rom", type=Path, default=None,
                         help=f"ROM stack .npz (default: {default_rom_path()})")
     parser.add_argument("--out", type=Path, default=Path("."), help="output directory (default .)")
+    parser.add_argument("--native", action="store_true",
+                        help="build FingerFE_native.fmu (plain C, needs gcc) instead of the pythonfmu FMU")
     args = parser.parse_args(argv)
     try:
-        build_fmu(args.rom, args.out)
+        build_fmu(args.rom, args.out, native=args.native)
     except BuildError as exc:
         print(f"build_fmu: error: {exc}", file=sys.stderr)
         return 2

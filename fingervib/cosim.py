@@ -77,7 +77,12 @@ class FingerFmu:
         self._fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=self.unzip_dir,
                               modelIdentifier=self.md.coSimulation.modelIdentifier,
                               instanceName=instance_name)
-        self._fmu.instantiate(callbacks=self._callbacks, loggingOn=logging_on)
+        try:
+            self._fmu.instantiate(callbacks=self._callbacks, loggingOn=logging_on)
+        except Exception as exc:  # fmpy raises a bare Exception; say what the FMU said
+            shutil.rmtree(self.unzip_dir, ignore_errors=True)
+            raise CosimError(f"cannot instantiate {self.path.name}: {exc}; FMU said: "
+                             f"{self.last_message()}") from exc
         self._needs_reset = False
         self._closed = False
         self.set_io(self.inputs, self.outputs)

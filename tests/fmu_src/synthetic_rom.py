@@ -75,3 +75,54 @@ def write_synthetic_stack(path, grips=(10.0, 30.0, 50.0), with_mcp: bool = True)
     return romdata.save_rom_stack(
         path, [M[0] for M in models], [M[1] for M in models], [M[2] for M in models], grips,
         inputs, outputs, provenance={"source": "tests/fmu_src/synthetic_rom.py (synthetic, not FE)"})
+
+
+def modal_integrated_model(grip_N: float, seed: int = 0):
+    """(A, B, C, D, input_names, output_names, triples) of a random stable ROM shaped like the
+    vector-fitted finger ROMs (romdata format 2): ROM inputs acc, vel and disp of the handle and
+    the MCP (three integrated triples per point), A in real modal form (2x2 pole pairs and 1x1
+    real poles) plus one dense 3x3 block, B sparse on the acc, vel and disp columns, dense C, and
+    D on the vel/disp columns only. Random numbers, not the finger: it only has the finger's
+    structure, so the FMUs' handling of that structure can be tested."""
+    rng = np.random.default_rng(seed)
+    points = ("handle", "mcp")
+    acc = [f"{p}_acc_{a}" for p in points for a in AXES]
+    vel = [f"{p}_vel_{a}" for p in points for a in AXES]
+    disp = [f"{p}_disp_{a}" for p in points for a in AXES]
+    inputs = disp + vel + acc
+    triples = [(a, v, d) for a, v, d in zip(acc, vel, disp)]
+    outputs = list(romdata.SEGMENT_OUTPUTS) + [romdata.GRIP_DYN_OUTPUT] + list(romdata.MCP_FORCE_OUTPUTS)
+    scale = 1.0 + grip_N / 40.0
+    blocks = []
+    for f in np.geomspace(20.0, 4000.0, 9):
+        z = rng.uniform(0.05, 0.4)
+        sig, om = -z * 2 * np.pi * f * scale, 2 * np.pi * f * np.sqrt(1 - z * z) * scale
+        blocks.append(np.array([[sig, om], [-om, sig]]))
+    for f in (15.0, 300.0, 2500.0):
+        blocks.append(np.array([[-2 * np.pi * f * scale]]))
+    M = rng.standard_normal((3, 3))
+    blocks.append(-2 * np.pi * 150.0 * (np.eye(3) + 0.3 * (M - M.T)) * scale)  # stable, not modal
+    A = np.zeros((sum(b.shape[0] for b in blocks),) * 2)
+    o = 0
+    for b in blocks:
+        A[o:o + b.shape[0], o:o + b.shape[0]] = b
+        o += b.shape[0]
+    n, m, p = A.shape[0], len(inputs), len(outputs)
+    B = np.zeros((n, m))
+    for i in range(n):  # each state driven by one or two ROM inputs, as in the fitted ROMs
+        for j in rng.choice(m, size=rng.integers(1, 3), replace=False):
+            B[i, j] = rng.standard_normal() * (2 * np.pi * 1000.0 if inputs[j] in acc else 10.0)
+    C = rng.standard_normal((p, n))
+    D = np.zeros((p, m))
+    D[:, [inputs.index(x) for x in vel + disp]] = rng.standard_normal((p, 12)) * np.r_[[1e2] * 6, [1e5] * 6]
+    return A, B, C, D, inputs, outputs, triples
+
+
+def write_modal_integrated_stack(path, grips=(10.0, 30.0, 50.0)):
+    """A stack of ``modal_integrated_model`` (seed per level) at ``grips``; returns the path."""
+    models = [modal_integrated_model(g, seed=i) for i, g in enumerate(grips)]
+    _, _, _, _, inputs, outputs, triples = models[0]
+    return romdata.save_rom_stack(
+        path, [M[0] for M in models], [M[1] for M in models], [M[2] for M in models], grips,
+        inputs, outputs, D=[M[3] for M in models], integrated_inputs=triples,
+        provenance={"source": "tests/fmu_src/synthetic_rom.py (random modal, not FE)"})

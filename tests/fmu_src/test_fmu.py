@@ -1,4 +1,8 @@
-"""FingerFE.fmu built from a synthetic ROM stack, exercised through fmpy (FMI 2.0 CS)."""
+"""FingerFE.fmu (pythonfmu) and FingerFE_native.fmu (plain C) built from a synthetic ROM stack,
+exercised through fmpy (FMI 2.0 CS): every test runs on both kinds of FMU.
+
+The pythonfmu FMU runs the reference stepper itself, so it must match it bit for bit; the
+native one computes its own matrix exponentials, so it must match to round-off (rtol 1e-9)."""
 import math
 import os
 import shutil
@@ -26,9 +30,25 @@ def rom_path(tmp_path_factory):
     return write_synthetic_stack(tmp_path_factory.mktemp("rom") / "synthetic_stack.npz")
 
 
-@pytest.fixture(scope="session")
-def fmu_path(rom_path, tmp_path_factory):
-    return build_fmu.build_fmu(rom_path, tmp_path_factory.mktemp("fmu"))
+@pytest.fixture(scope="session", params=["python", "native"])
+def fmu_path(request, rom_path, tmp_path_factory):
+    if request.param == "native" and shutil.which("gcc") is None:
+        pytest.skip("gcc is not installed: no native FMU")
+    return build_fmu.build_fmu(rom_path, tmp_path_factory.mktemp(f"fmu_{request.param}"),
+                               native=request.param == "native")
+
+
+def is_native(fmu_path):
+    return Path(fmu_path).name == "FingerFE_native.fmu"
+
+
+def assert_matches_reference(fmu_path, y, ref):
+    if is_native(fmu_path):
+        # round-off of a different matrix exponential, relative to each output's scale
+        err = np.abs(y - ref) / np.abs(ref).max(axis=0)
+        assert err.max() <= 1e-9, f"max error {err.max():.3g} of the output's scale"
+    else:
+        assert np.array_equal(y, ref)
 
 
 @pytest.fixture(scope="module")
@@ -104,6 +124,8 @@ def test_simulate_fmu_with_structured_and_csv_input(fmu_path, rom_path, tmp_path
 def test_two_instances_are_independent(fmu_path, rom_path):
     rng = np.random.default_rng(1)
     ua, ub = rng.standard_normal((200, 6)), rng.standard_normal((200, 6))
+    with FingerFmu(fmu_path, "solo") as f:  # each run alone, for the bit-exact comparison
+        solo_a, solo_b = fmu_run(f, 30.0, ua), fmu_run(f, 45.0, ub)
     with FingerFmu(fmu_path, "a") as fa, FingerFmu(fmu_path, "b") as fb:
         fa.initialize({"grip_force_N_static": 30.0})
         fb.initialize({"grip_force_N_static": 45.0})
@@ -112,8 +134,10 @@ def test_two_instances_are_independent(fmu_path, rom_path):
             fa.set_inputs(ua[k]); fb.set_inputs(ub[k])
             fa.do_step(k * DT, DT); fb.do_step(k * DT, DT)
             ya.append(fa.get_outputs().copy()); yb.append(fb.get_outputs().copy())
+    assert np.array_equal(np.array(ya), solo_a) and np.array_equal(np.array(yb), solo_b)
     ref_a, ref_b = reference_run(rom_path, 30.0, ua), reference_run(rom_path, 45.0, ub)
-    assert np.array_equal(np.array(ya)[:, :13], ref_a) and np.array_equal(np.array(yb)[:, :13], ref_b)
+    assert_matches_reference(fmu_path, np.array(ya)[:, :13], ref_a)
+    assert_matches_reference(fmu_path, np.array(yb)[:, :13], ref_b)
 
 
 def test_reset_reproduces_run_bit_exactly(inst):
