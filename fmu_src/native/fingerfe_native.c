@@ -87,8 +87,8 @@ typedef struct {
     double w1;       /* weight of lev1 */
     int n, nblk, nw, P;
     int *bsize, *boff, *aoff, *voff, *nc, *coff, *col;  /* col: nonzero columns of w per block */
-    int W;                 /* entries per row of the step operator (ELL storage, padded) */
-    int *colidx;           /* n x W columns into z = [x; w; 0]; row i = [E_b row, G_b row, pad] */
+    int *bk, *kofs;        /* per block: k = s + nc columns of z = [x; w] it reads, from kofs */
+    int *colidx;           /* those columns: the block's states, then its input columns */
     double *A, *B;   /* A blocks; B: n x m_rom */
     double *Ct;      /* n x P: weighted C transposed, zero padded */
     double *Dv, *Dd; /* r x P: weighted D columns of vel and disp */
@@ -312,7 +312,7 @@ static void free_model(Model *m) {
     if (!m) return;
     for (i = 0; i < CACHE_SIZE; i++) free(m->disc[i].val);
     free(m->bsize); free(m->boff); free(m->aoff); free(m->voff); free(m->nc); free(m->coff);
-    free(m->colidx);
+    free(m->colidx); free(m->bk); free(m->kofs);
     free(m->col); free(m->A); free(m->B); free(m->Ct); free(m->Dv); free(m->Dd);
     free(m);
 }
@@ -418,26 +418,30 @@ static Model *build_model(Instance *c, double grip) {
             m->nc[b] = nnz - m->coff[b];
         }
         m->coff[m->nblk] = nnz;
-        {   /* ELL: row o+li of block b holds E_b[li, :] at columns o.., then G_b[li, :] at
-             * n + col, then padding pointing at the zero z[n + nw] with value 0 */
-            int row = 0, li, j, W = 1;
-            for (b = 0; b < m->nblk; b++) if (m->bsize[b] + m->nc[b] > W) W = m->bsize[b] + m->nc[b];
-            m->W = W;
-            m->colidx = (int *)malloc(sizeof(int) * ((size_t)m->n * W + 1));
+        {   /* Block b's step [E_b G_b] reads k = s + nc entries of z = [x; w]: its own states,
+             * then its input columns. Values column by column, the s rows of a column adjacent
+             * (for the 2x2 blocks: interleaved pairs, one 2-wide multiply per column). */
+            int j, q = 0, v = 0;
+            m->bk = (int *)calloc(m->nblk, sizeof(int));
+            m->kofs = (int *)calloc(m->nblk + 1, sizeof(int));
+            for (b = 0; b < m->nblk; b++) q += m->bsize[b] + m->nc[b];
+            m->colidx = (int *)malloc(sizeof(int) * ((size_t)q + 1));
+            q = 0;
             for (b = 0; b < m->nblk; b++) {
-                m->voff[b] = m->boff[b] * W;
-                for (li = 0; li < m->bsize[b]; li++, row++) {
-                    int *cr = m->colidx + (size_t)row * W, q = 0;
-                    for (j = 0; j < m->bsize[b]; j++) cr[q++] = m->boff[b] + j;
-                    for (j = 0; j < m->nc[b]; j++) cr[q++] = m->n + m->col[m->coff[b] + j];
-                    while (q < W) cr[q++] = m->n + m->nw;
-                }
+                m->bk[b] = m->bsize[b] + m->nc[b];
+                m->kofs[b] = q;
+                m->voff[b] = v;
+                for (j = 0; j < m->bsize[b]; j++) m->colidx[q++] = m->boff[b] + j;
+                for (j = 0; j < m->nc[b]; j++) m->colidx[q++] = m->n + m->col[m->coff[b] + j];
+                v += m->bsize[b] * m->bk[b];
             }
+            m->kofs[m->nblk] = q;
+            m->voff[m->nblk] = v;
         }
     }
     for (i = 0; i < CACHE_SIZE; i++) {
         m->disc[i].dt = -1.0;
-        m->disc[i].val = (double *)calloc((size_t)m->n * m->W + 1, sizeof(double));  /* padding stays 0 */
+        m->disc[i].val = (double *)calloc((size_t)m->voff[m->nblk] + 1, sizeof(double));
     }
     return m;
 }
@@ -461,7 +465,7 @@ static int discretise(Instance *c, Model *m, Disc *d, double h) {
         if (!expm_small(N, M)) { free(M); free(Bb); d->dt = -1.0; return 0; }
         /* E = M[0:s, 0:s]; P1, P2, P3 = M[0:s, s:2s], [2s:3s], [3s:4s] */
         for (i = 0; i < s; i++)
-            for (j = 0; j < s; j++) d->val[m->voff[b] + i * m->W + j] = M[i * N + j];
+            for (j = 0; j < s; j++) d->val[m->voff[b] + j * s + i] = M[i * N + j];  /* column j, row i */
         for (ci = 0; ci < m->nc[b]; ci++) {
             int wcol = m->col[m->coff[b] + ci], t;
             /* this column's forcing g0, g1, g2 per unit of w[wcol] (rows of the block) */
@@ -486,7 +490,7 @@ static int discretise(Instance *c, Model *m, Disc *d, double h) {
                 for (j = 0; j < s; j++)
                     acc += M[i * N + s + j] * Bb[j] + M[i * N + 2 * s + j] * Bb[s + j]
                            + M[i * N + 3 * s + j] * Bb[2 * s + j];
-                d->val[m->voff[b] + i * m->W + s + ci] = acc;
+                d->val[m->voff[b] + (s + ci) * s + i] = acc;
             }
         }
     }
@@ -919,18 +923,35 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real t, fmi2Real h, fmi2Boolean no
         return fmi2Discard;
     }
     for (j = 0; j < r; j++) { w[R->m_ext + j] = c->v[j]; w[R->m_ext + r + j] = c->d[j]; }
-    {   /* xn = [E G] [x; w]: one sparse product (block-diagonal E, sparse input columns) */
-        const int W = m->W, n = m->n, *ci = m->colidx;
-        const double *val = dsc->val, *z = c->z;
-        if (W == 4) {  /* the finger ROMs: 2x2 blocks with up to 2 input columns */
-            for (i = 0; i < n; i++, ci += 4, val += 4)
-                xn[i] = val[0] * z[ci[0]] + val[1] * z[ci[1]] + val[2] * z[ci[2]] + val[3] * z[ci[3]];
-        } else {
-            for (i = 0; i < n; i++, ci += W, val += W) {
-                double acc = 0.0;
-                for (j = 0; j < W; j++) acc += val[j] * z[ci[j]];
-                xn[i] = acc;
+    {   /* xn = [E G] [x; w], block by block (block-diagonal E, sparse input columns) */
+        const double *z = c->z, *val = dsc->val;
+        const int *bsize = m->bsize, *bk = m->bk, *boff = m->boff;
+        const int *ci = m->colidx;
+        int b, k;
+        for (b = 0; b < m->nblk; b++) {
+            const int s = bsize[b], kb = bk[b];
+            double *out = xn + boff[b];
+            if (s == 2) {  /* the vector-fitted ROMs' complex pole pairs */
+                double a0 = 0.0, a1 = 0.0;
+                for (k = 0; k < kb; k++) {
+                    const double zk = z[ci[k]];
+                    a0 += val[2 * k] * zk;
+                    a1 += val[2 * k + 1] * zk;
+                }
+                out[0] = a0; out[1] = a1;
+            } else if (s == 1) {
+                double a0 = 0.0;
+                for (k = 0; k < kb; k++) a0 += val[k] * z[ci[k]];
+                out[0] = a0;
+            } else {
+                for (i = 0; i < s; i++) out[i] = 0.0;
+                for (k = 0; k < kb; k++) {
+                    const double zk = z[ci[k]];
+                    for (i = 0; i < s; i++) out[i] += val[k * s + i] * zk;
+                }
             }
+            ci += kb;
+            val += s * kb;
         }
     }
     {
