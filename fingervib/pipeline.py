@@ -671,6 +671,7 @@ def cli_build_fmu(config: Config, args) -> int:
     _, stack = rom_stack_stage(config, args.preset, list(config.grip.levels_N), cache, mesh)
     fmu = fmu_in_out(stack, Path(args.out))
     log(f"built and validated {fmu} (ROM stack {stack})")
+    native_fmu_in_out(stack, Path(args.out), fmu, config.grip.levels_N)
     return 0
 
 
@@ -766,6 +767,44 @@ def fmu_in_out(stack: Path, out: Path) -> Path:
     return fmu
 
 
+def native_fmu_in_out(stack: Path, out: Path, python_fmu: Path, grips) -> dict:
+    """Build and validate FingerFE_native.fmu in ``out`` (unless the one there was built from
+    ``stack``) and check it against the pythonfmu FMU at every grip level and midway between
+    the first two. Returns the summary entry; without a C compiler the entry says so and
+    nothing is built (the pythonfmu FMU is the one the run needs)."""
+    import shutil
+
+    from fingervib import system_model as sm
+    from fingervib.cache import atomic_write_text
+
+    fmu, stamp = Path(out) / "FingerFE_native.fmu", Path(out) / "FingerFE_native.fmu.check.json"
+    if fmu.exists() and stamp.exists():
+        try:
+            entry = json.loads(stamp.read_text())
+        except ValueError:
+            entry = {}
+        if entry.get("stack") == stack.name:
+            return entry
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        log("native FMU skipped: no C compiler (gcc) on this machine")
+        return {"built": False, "reason": "no C compiler (gcc) found"}
+    t0 = time.perf_counter()
+    fmu = sm.native_fmu_stage(stack, out)
+    levels = sorted(float(g) for g in grips)
+    check_grips = levels + ([0.5 * (levels[0] + levels[1])] if len(levels) > 1 else [])
+    diff = sm.compare_fmus(python_fmu, fmu, check_grips)
+    entry = {"built": True, "fmu": fmu.name, "stack": stack.name,
+             "max_output_difference_vs_pythonfmu": diff,
+             "check_steps": 2000, "wall_s": round(time.perf_counter() - t0, 2)}
+    log(f"native FMU: {fmu} (vs pythonfmu over 2000 steps: max output difference "
+        f"{diff['max']:.2g} of each output's scale)")
+    if not diff["max"] <= 1e-6:
+        raise RuntimeError(f"{fmu} differs from {python_fmu} by {diff['max']:.3g} of an output's "
+                           "scale (limit 1e-6): the native FMU is wrong, do not use it")
+    atomic_write_text(stamp, json.dumps(entry, indent=1))
+    return entry
+
+
 def cli_cosim(config: Config, args) -> int:
     cache = StageCache(_cache_dir(args))
     mesh = mesh_stage(config, args.preset, _cache_dir(args))
@@ -819,6 +858,7 @@ def cli_run(config: Config, args) -> int:
     roms, stack = rom_stack_stage(config, args.preset, grips, cache, mesh)
     fmu = fmu_in_out(stack, out)
     log(f"FMU: {fmu}")
+    native = native_fmu_in_out(stack, out, fmu, grips)
     # every grip level: the preloaded levels are different models (~10 s per level)
     entries = _cosim_entries(config, fmu, sweeps, np.asarray(COSIM_CHECK_FREQS_HZ), roms, cache,
                              stack.stem)
@@ -838,6 +878,7 @@ def cli_run(config: Config, args) -> int:
                                 "converged": bool(r.converged)} for g, r in roms.items()},
         "cosim": {grip_label(g): e for g, e in entries.items()},
         "fmu": str(fmu.name),
+        "fmu_native": native,
         "run_wall_s": round(time.perf_counter() - t_start, 1),
     })
     log(f"done in {time.perf_counter() - t_start:.0f} s → {out}/summary.json")

@@ -421,6 +421,50 @@ def fmu_stage(rom_stack_path, out_dir) -> Path:
     return Path(path)
 
 
+def native_fmu_stage(rom_stack_path, out_dir) -> Path:
+    """Build ``FingerFE_native.fmu`` (plain C) from the stack into ``out_dir`` and validate it
+    like :func:`fmu_stage`. Raises ``build_fmu.BuildError`` without a C compiler."""
+    import build_fmu
+    from fmpy.validation import validate_fmu
+    path = build_fmu.build_fmu(rom_stack_path, out_dir, native=True)
+    problems = validate_fmu(str(path))
+    if problems:
+        raise RuntimeError(f"{path} failed fmpy validation: {problems}")
+    return Path(path)
+
+
+def compare_fmus(fmu_a, fmu_b, grips_N, n_steps: int = 2000, dt: float | None = None) -> dict:
+    """Step two FMUs with the same inputs (a sum of sines in every input, 37–2900 Hz) at each
+    grip and return, per grip, the largest output difference relative to that output's
+    largest magnitude (in FMU a), plus the worst over all. Used to check the native FMU
+    against the pythonfmu one, which runs the reference stepper."""
+    from fingervib import cosim
+    from fingervib.report import grip_label
+    dt = dt or cosim.DEFAULT_DT
+    out = {}
+    with cosim.FingerFmu(fmu_a, "compare_a") as fa, cosim.FingerFmu(fmu_b, "compare_b") as fb:
+        if fa.inputs != fb.inputs or fa.outputs != fb.outputs:
+            raise RuntimeError(f"{fmu_a} and {fmu_b} have different variables")
+        t = dt * np.arange(n_steps)
+        freqs = np.geomspace(37.0, 2900.0, len(fa.inputs))
+        U = np.sin(2 * np.pi * np.outer(t, freqs) + np.arange(len(freqs)))
+        for g in grips_N:
+            ys = []
+            for f in (fa, fb):
+                f.initialize({"grip_force_N_static": float(g)})
+                y = np.empty((n_steps, len(f.outputs)))
+                for k in range(n_steps):
+                    f.set_inputs(U[k])
+                    f.do_step(t[k], dt)
+                    y[k] = f.get_outputs()
+                ys.append(y)
+            scale = np.abs(ys[0]).max(axis=0)
+            scale[scale == 0] = 1.0
+            out[grip_label(g)] = float((np.abs(ys[1] - ys[0]) / scale).max())
+    out["max"] = max(out.values())
+    return out
+
+
 # ----------------------------------------------------------------------------------------------
 # Co-simulation check
 # ----------------------------------------------------------------------------------------------

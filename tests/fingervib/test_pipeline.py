@@ -227,3 +227,29 @@ def test_sweep_warns_before_a_large_superlu_solve(tmp_path, monkeypatch, capsys)
         err = capsys.readouterr().err
         assert (f"{n_dof} DOF with SciPy SuperLU" in err) is warned
         assert ('pip install ".[fast]"' in err) is warned
+
+
+def test_native_fmu_is_checked_against_pythonfmu_and_cached(tmp_path, monkeypatch):
+    import shutil
+
+    import build_fmu
+    from fingervib import pipeline
+    from tests.fmu_src.synthetic_rom import write_synthetic_stack
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc is not installed")
+    stack = write_synthetic_stack(tmp_path / "stack_abc.npz")
+    py_fmu = build_fmu.build_fmu(stack, tmp_path)
+    entry = pipeline.native_fmu_in_out(stack, tmp_path, py_fmu, (10.0, 30.0, 50.0))
+    assert entry["built"] and (tmp_path / "FingerFE_native.fmu").exists()
+    assert set(entry["max_output_difference_vs_pythonfmu"]) == {"10", "30", "50", "20", "max"}
+    assert entry["max_output_difference_vs_pythonfmu"]["max"] <= 1e-9
+    # served from the stamp the second time: no build, no comparison
+    monkeypatch.setattr(pipeline, "log", lambda msg: pytest.fail(f"rebuilt: {msg}"))
+    assert pipeline.native_fmu_in_out(stack, tmp_path, py_fmu, (10.0, 30.0, 50.0)) == entry
+    # without a compiler the run goes on with the pythonfmu FMU and says why
+    monkeypatch.setattr(shutil, "which", lambda name: None)
+    messages = []
+    monkeypatch.setattr(pipeline, "log", messages.append)
+    entry = pipeline.native_fmu_in_out(stack, tmp_path / "other", py_fmu, (10.0, 30.0, 50.0))
+    assert entry == {"built": False, "reason": "no C compiler (gcc) found"}
+    assert any("no C compiler" in m for m in messages)
