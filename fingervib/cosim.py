@@ -24,6 +24,7 @@ point values at the communication points; the transmissibility is referred to th
 """
 from __future__ import annotations
 
+import ctypes
 import math
 import shutil
 from dataclasses import dataclass, field
@@ -37,6 +38,7 @@ from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (FMU2Slave, fmi2CallbackAllocateMemoryTYPE, fmi2CallbackFreeMemoryTYPE,
                        fmi2CallbackFunctions, fmi2CallbackLoggerTYPE, fmi2Real, fmi2ValueReference)
 
+from fingervib import master_kernel
 from fmu_src.stepper import zoh
 
 DEFAULT_DT = 1.0 / 20000.0
@@ -44,6 +46,9 @@ AXES = ("x", "y", "z")
 SEGMENTS = ("distal", "middle", "proximal")
 #: Palm/arm block outputs (lumped.palm_arm names) feeding FMU inputs.
 DEFAULT_PALM_TO_FMU = {f"palm_acc_{a}": f"mcp_acc_{a}" for a in AXES}
+
+
+_STATUS = {0: "ok", 1: "warning", 2: "discard", 3: "error", 4: "fatal", 5: "pending"}
 
 
 class CosimError(RuntimeError):
@@ -85,6 +90,23 @@ class FingerFmu:
                              f"{self.last_message()}") from exc
         self._needs_reset = False
         self._closed = False
+        # The per-step calls go straight to the library's entry points (fmpy has already set
+        # their argtypes): fmpy's Python wrappers around them cost ~1.5 us per call, more than
+        # the native FMU's whole step. The status is checked here instead.
+        dll = self._fmu.dll
+        self._raw_set_real, self._raw_do_step, self._raw_get_real = (
+            dll.fmi2SetReal, dll.fmi2DoStep, dll.fmi2GetReal)
+        self._component = self._fmu.component
+        # The same entry points with plain addresses as arguments, for run_block: rows of numpy
+        # arrays are passed without copying them into ctypes buffers.
+        addr = lambda f: ctypes.cast(f, ctypes.c_void_p).value  # noqa: E731
+        io = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_size_t,
+                              ctypes.c_void_p)
+        self._p_set_real, self._p_get_real = io(addr(dll.fmi2SetReal)), io(addr(dll.fmi2GetReal))
+        self._p_do_step = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double,
+                                           ctypes.c_double, ctypes.c_int)(addr(dll.fmi2DoStep))
+        # ... and their addresses, for the compiled master loop (fingervib.master_kernel)
+        self._entry_points = (addr(dll.fmi2SetReal), addr(dll.fmi2DoStep), addr(dll.fmi2GetReal))
         self.set_io(self.inputs, self.outputs)
 
     def _make_callbacks(self):
@@ -108,6 +130,7 @@ class FingerFmu:
             raise CosimError(f"FMU has no variables {missing}")
         self.io_inputs, self.io_outputs = list(inputs), list(outputs)
         ni, no = len(inputs), len(outputs)
+        self._n_in, self._n_out = ni, no
         self._in_vr = (fmi2ValueReference * ni)(*[self.vr[n] for n in inputs])
         self._in_val = (fmi2Real * ni)()
         self._in_np = np.ctypeslib.as_array(self._in_val) if ni else np.zeros(0)
@@ -137,20 +160,62 @@ class FingerFmu:
 
     def set_inputs(self, values) -> None:
         self._in_np[:] = values
-        status = self._fmu.fmi2SetReal(self._fmu.component, self._in_vr, len(self.io_inputs), self._in_val)
-        if status:  # fmpy raises for > warning already; keep the check for other fmpy versions
-            raise CosimError(f"fmi2SetReal returned {status}")
+        status = self._raw_set_real(self._component, self._in_vr, self._n_in, self._in_val)
+        if status > 1:
+            raise CosimError(f"fmi2SetReal returned status {status} ({_STATUS.get(status)}); "
+                             f"FMU said: {self.last_message()}")
 
     def do_step(self, t: float, dt: float) -> None:
-        try:
-            self._fmu.fmi2DoStep(self._fmu.component, t, dt, 1)
-        except FMICallException as exc:
-            raise CosimError(f"doStep at t = {t} s failed: {exc}; FMU said: {self.last_message()}") from exc
+        status = self._raw_do_step(self._component, t, dt, 1)
+        if status > 1:
+            raise CosimError(f"doStep at t = {t} s failed: fmi2DoStep returned status {status} "
+                             f"({_STATUS.get(status)}); FMU said: {self.last_message()}")
 
     def get_outputs(self) -> np.ndarray:
         """Values of ``io_outputs`` (a view into a reused buffer: copy to keep)."""
-        self._fmu.fmi2GetReal(self._fmu.component, self._out_vr, len(self.io_outputs), self._out_val)
+        status = self._raw_get_real(self._component, self._out_vr, self._n_out, self._out_val)
+        if status > 1:
+            raise CosimError(f"fmi2GetReal returned status {status} ({_STATUS.get(status)}); "
+                             f"FMU said: {self.last_message()}")
         return self._out_np
+
+    def run_block(self, U: np.ndarray, t0: float, dt: float, Y: np.ndarray) -> None:
+        """Step ``len(U)`` times from ``t0``: row i of ``U`` (C-contiguous float64, one column per
+        ``io_inputs``) is held over step i, and the ``io_outputs`` at its end are written into
+        row i of ``Y``. Three FMI calls per step and nothing else: this loop is what bounds the
+        co-simulation's real-time factor. A failing call raises CosimError naming the step; the
+        rows before it are filled."""
+        n = U.shape[0]
+        if (U.dtype != np.float64 or Y.dtype != np.float64 or not U.flags.c_contiguous
+                or not Y.flags.c_contiguous or U.shape[1:] != (self._n_in,)
+                or Y.shape[0] < n or Y.shape[1:] != (self._n_out,)):
+            raise ValueError("run_block needs C-contiguous float64 U (n, inputs) and Y (n, outputs)")
+        comp = self._component  # fmpy keeps the c_void_p result as an int
+        vin, vout = ctypes.addressof(self._in_vr), ctypes.addressof(self._out_vr)
+        ni, no = self._n_in, self._n_out
+        kern = master_kernel.kernel()
+        if kern is not None:  # the same three calls per step, looped in C
+            which = ctypes.c_int(0)
+            i = kern.fv_run_open(*self._entry_points, comp, vin, ni, vout, no, U.ctypes.data,
+                                 Y.ctypes.data, n, t0, dt, ctypes.byref(which))
+            if i >= 0:
+                self._raise_step(("fmi2SetReal", "fmi2DoStep", "fmi2GetReal")[which.value - 1], i,
+                                 t0 + i * dt)
+            return
+        set_real, do_step, get_real = self._p_set_real, self._p_do_step, self._p_get_real
+        u0, us = U.ctypes.data, U.strides[0]
+        y0, ys = Y.ctypes.data, Y.strides[0]
+        for i in range(n):
+            if set_real(comp, vin, ni, u0 + i * us) > 1:
+                self._raise_step("fmi2SetReal", i, t0 + i * dt)
+            if do_step(comp, t0 + i * dt, dt, 1) > 1:
+                self._raise_step("fmi2DoStep", i, t0 + i * dt)
+            if get_real(comp, vout, no, y0 + i * ys) > 1:
+                self._raise_step("fmi2GetReal", i, t0 + i * dt)
+
+    def _raise_step(self, call: str, i: int, t: float):
+        raise CosimError(f"doStep at t = {t} s (step {i} of the block) failed: {call} returned an "
+                         f"error status (discard or worse); FMU said: {self.last_message()}")
 
     def get(self, names: Sequence[str]) -> list[float]:
         return self._fmu.getReal([self.vr[n] for n in names])
@@ -428,6 +493,10 @@ class _Run:
 
     def advance(self, n: int):
         """Run n steps; returns (t (n,), y (n, p)) at the ends of the steps, palm outputs or None."""
+        with master_kernel.single_blas_thread():
+            return self._advance(n)
+
+    def _advance(self, n: int):
         dt, fmu, u = self.dt, self.fmu, self._fmu_u
         t_start = self.t0 + self.k * dt
         held = self.source.block(t_start, dt, n)
@@ -440,52 +509,207 @@ class _Run:
             if self._src_to_fmu:
                 si, fj = zip(*self._src_to_fmu)
                 U[:, list(fj)] = held[:, list(si)]
-            set_inputs, do_step, get_outputs = fmu.set_inputs, fmu.do_step, fmu.get_outputs
-            t0k = self.t0 + self.k * dt
-            for i in range(n):
-                set_inputs(U[i])
-                do_step(t0k + i * dt, dt)
-                ys[i] = get_outputs()
+            fmu.run_block(U, self.t0 + self.k * dt, dt, ys)
             if n:
                 self._y_prev = ys[-2].copy() if n > 1 else self.y
                 self.y = ys[-1].copy()
         else:
-            palm = self.palm
-            up = np.zeros(len(palm.input_names))
-            zs = np.empty((n, len(palm.output_names)))
-            # The palm's outputs at t_k take point values of the handle signals at t_k.
-            points = self.source.sample(t_start + dt * np.arange(n)) if self._palm_in_src else None
-            for i in range(n):
-                t = self.t0 + (self.k + i) * dt
-                h = held[i]
-                for si, j in self._src_to_fmu:
-                    u[j] = h[si]
-                # Palm outputs at t_k use the FMU's output at t_k (the FMU is strictly proper, so
-                # this is no algebraic loop even though the palm's acceleration has feedthrough).
-                y_mid = 1.5 * self.y - 0.5 * self._y_prev
-                for pi, fj in self._palm_in_fmu:
-                    up[pi] = self.y[fj]
-                for pi, si in self._palm_in_src:
-                    up[pi] = points[i, si]
-                zp = palm.outputs(up)
-                zp_prev = zp if self._zp_prev is None else self._zp_prev
-                for pi, j in self._palm_to_fmu:
-                    u[j] = 1.5 * zp[pi] - 0.5 * zp_prev[pi]
-                for pi, fj in self._palm_in_fmu:
-                    up[pi] = y_mid[fj]
-                for pi, si in self._palm_in_src:
-                    up[pi] = h[si]  # held over the step like the FMU's handle inputs
-                palm.step(up, dt)
-                self._zp_prev = zp
-                fmu.set_inputs(u)
-                fmu.do_step(t, dt)
-                self._y_prev = self.y
-                self.y = fmu.get_outputs().copy()
-                ys[i] = self.y
-                zs[i] = zp  # palm outputs at t_k (start of the step)
+            ys, zs = self._advance_coupled(n, held, t_start)
         self.k += n
         t_end = self.t0 + (self.k - n + 1 + np.arange(n)) * dt
         return t_end, ys, zs
+
+
+    # -- the palm/arm coupling as one linear map per step --------------------------------------
+    #
+    # Per step k (t_k -> t_k+1), with y_k the FMU outputs at t_k, h_k the held source values
+    # and p_k their point values at t_k:
+    #     zp_k    = Cp xp_k + Dp (S_yp y_k + S_ep p_k)          palm outputs at t_k
+    #     u_k     = S_ef h_k + S_pf (1.5 zp_k - 0.5 zp_k-1)     FMU inputs (mid-step extrapolation)
+    #     xp_k+1  = Ad xp_k + Bd (S_yp (1.5 y_k - 0.5 y_k-1) + S_ep h_k)
+    #     y_k+1   = FMU step with u_k held.
+    # With q_k = [xp_k; zp_k-1 (the entries feeding the FMU); yF_k; yF_k-1 (the FMU outputs
+    # feeding the palm)] everything but the FMU is linear:
+    #     [u_k+1; q_k+1] = M [q_k; y_k+1; h_k; p_k; h_k+1; p_k+1].
+    # Row k of the block's array R is [u_k | q_k | y_k+1 | h_k | p_k | h_k+1 | p_k+1], so a
+    # step is the FMU's three calls on row k's memory and one np.dot into row k+1: the
+    # arithmetic of _advance_coupled_loop (kept as its reference), without its ~20 numpy calls
+    # per step. Tests check the two agree to round-off.
+
+    def _coupling_maps(self):
+        palm, dt = self.palm, self.dt
+        Ad, Bd = zoh(palm.A, palm.B, dt)
+        Cp, Dp = palm.C, palm.D
+        nx, nz, nup = Ad.shape[0], Cp.shape[0], Bd.shape[1]
+        ny, nu, ne = len(self.y), len(self._fmu_u), len(self.source.names)
+        zsel = sorted({pi for pi, _ in self._palm_to_fmu})      # palm outputs feeding the FMU
+        ysel = sorted({fj for _, fj in self._palm_in_fmu})      # FMU outputs feeding the palm
+        S_yp = np.zeros((nup, ny))
+        for pi, fj in self._palm_in_fmu:
+            S_yp[pi, fj] = 1.0
+        S_ep = np.zeros((nup, ne))
+        for pi, si in self._palm_in_src:
+            S_ep[pi, si] = 1.0
+        S_pf = np.zeros((nu, nz))
+        for pi, j in self._palm_to_fmu:
+            S_pf[j, pi] = 1.0
+        S_ef = np.zeros((nu, ne))
+        for si, j in self._src_to_fmu:
+            S_ef[j, si] = 1.0
+        nzs, nys = len(zsel), len(ysel)
+        ix = slice(0, nx)
+        iz = slice(nx, nx + nzs)
+        iy = slice(nx + nzs, nx + nzs + nys)
+        iyp = slice(nx + nzs + nys, nx + nzs + 2 * nys)
+        nq = nx + nzs + 2 * nys
+        Py = np.eye(ny)[ysel]                                  # y -> yF
+        Zq = np.zeros((nz, nq))                                # zp_k = Zq q_k + Ze p_k
+        Zq[:, ix] = Cp
+        Zq[:, iy] = Dp @ S_yp @ Py.T
+        Ze = Dp @ S_ep
+        Ezp = np.zeros((nz, nq))                               # zp_k-1 (selected entries)
+        Ezp[zsel, iz] = np.eye(nzs)
+        Uq = S_pf @ (1.5 * Zq - 0.5 * Ezp)
+        Uh, Up = S_ef, 1.5 * S_pf @ Ze
+        BdY = Bd @ S_yp @ Py.T
+        Qq = np.zeros((nq, nq))
+        Qq[ix, ix] = Ad
+        Qq[ix, iy] = 1.5 * BdY
+        Qq[ix, iyp] = -0.5 * BdY
+        Qq[iz] = Zq[zsel]
+        Qq[iyp, iy] = np.eye(nys)
+        Qy = np.zeros((nq, ny))
+        Qy[iy] = Py
+        Qh = np.zeros((nq, ne))
+        Qh[ix] = Bd @ S_ep
+        Qp = np.zeros((nq, ne))
+        Qp[iz] = Ze[zsel]
+        M = np.block([[Uq @ Qq, Uq @ Qy, Uq @ Qh, Uq @ Qp, Uh, Up],
+                      [Qq, Qy, Qh, Qp, np.zeros((nq, ne)), np.zeros((nq, ne))]])
+        # CSR of M for the C loop: only ~5 % of M is non-zero (selections, the 6-state palm)
+        nz = M != 0
+        rowptr = np.concatenate([[0], np.cumsum(nz.sum(axis=1))]).astype(np.intc)
+        cols = np.nonzero(nz)[1].astype(np.intc)
+        M_csr = (rowptr, cols, np.ascontiguousarray(M[nz]))
+        return dict(M=np.ascontiguousarray(M), M_csr=M_csr, Uq=Uq, Uh=Uh, Up=Up, Zq=Zq, Ze=Ze, zsel=zsel,
+                    ysel=ysel, ix=ix, iz=iz, iy=iy, iyp=iyp, nq=nq, Cp=Cp, Dp=Dp, S_yp=S_yp,
+                    S_ep=S_ep)
+
+    def _advance_coupled(self, n: int, held: np.ndarray, t_start: float):
+        dt, fmu, palm = self.dt, self.fmu, self.palm
+        if getattr(self, "_maps", None) is None:
+            self._maps = self._coupling_maps()
+        mp = self._maps
+        nu, ny, ne, nq = len(self._fmu_u), len(self.y), held.shape[1], mp["nq"]
+        ix, iz, iy, iyp, zsel, ysel = (mp[k] for k in ("ix", "iz", "iy", "iyp", "zsel", "ysel"))
+        # point values of the handle signals at t_k, for the palm's outputs (feedthrough)
+        points = (self.source.sample(t_start + dt * np.arange(n)) if self._palm_in_src
+                  else np.zeros((n, ne)))
+        q0 = np.zeros(nq)
+        q0[ix] = palm.x
+        q0[iy] = self.y[ysel]
+        q0[iyp] = self._y_prev[ysel]
+        if self._zp_prev is None:   # first step of the run: zp_-1 = zp_0 (no extrapolation)
+            zp0 = mp["Zq"] @ q0 + mp["Ze"] @ points[0] if n else np.zeros(len(palm.output_names))
+            q0[iz] = zp0[zsel]
+        else:
+            q0[iz] = self._zp_prev[zsel]
+        w = nu + nq + ny + 4 * ne
+        R = np.zeros((n + 1, w))
+        o_y, o_e = nu + nq, nu + nq + ny
+        R[0, nu:nu + nq] = q0
+        R[0, :nu] = mp["Uq"] @ q0 + mp["Uh"] @ held[0] + mp["Up"] @ points[0] if n else 0.0
+        R[:n, o_e:o_e + ne] = held
+        R[:n, o_e + ne:o_e + 2 * ne] = points
+        R[:n - 1, o_e + 2 * ne:o_e + 3 * ne] = held[1:]
+        R[:n - 1, o_e + 3 * ne:o_e + 4 * ne] = points[1:]
+        M = mp["M"]
+        tail, head = R[:, nu:], R[:, :nu + nq]
+        set_real, do_step, get_real = fmu._p_set_real, fmu._p_do_step, fmu._p_get_real
+        comp = fmu._component
+        vin, vout = ctypes.addressof(fmu._in_vr), ctypes.addressof(fmu._out_vr)
+        if fmu.io_inputs != fmu.inputs or fmu.io_outputs != fmu.outputs:
+            raise CosimError("the coupled run needs the FMU's io set to all inputs and outputs")
+        base, stride = R.ctypes.data, R.strides[0]
+        y_off = o_y * R.itemsize
+        t0k = self.t0 + self.k * dt
+        dot = np.dot
+        kern = master_kernel.kernel()
+        if kern is not None:  # the same loop in C (fingervib.master_kernel)
+            which = ctypes.c_int(0)
+            rowptr, cols, vals = mp["M_csr"]
+            i = kern.fv_run_coupled(*fmu._entry_points, comp, vin, nu, vout, ny, base, n, w, o_y,
+                                    nu, rowptr.ctypes.data, cols.ctypes.data, vals.ctypes.data,
+                                    M.shape[0], t0k, dt, ctypes.byref(which))
+            if i >= 0:
+                fmu._raise_step(("fmi2SetReal", "fmi2DoStep", "fmi2GetReal")[which.value - 1], i,
+                                t0k + i * dt)
+            n_py = 0
+        else:
+            n_py = n
+        for i in range(n_py):
+            row = base + i * stride
+            t = t0k + i * dt
+            if set_real(comp, vin, nu, row) > 1:
+                fmu._raise_step("fmi2SetReal", i, t)
+            if do_step(comp, t, dt, 1) > 1:
+                fmu._raise_step("fmi2DoStep", i, t)
+            if get_real(comp, vout, ny, row + y_off) > 1:
+                fmu._raise_step("fmi2GetReal", i, t)
+            dot(M, tail[i], out=head[i + 1])
+        ys = R[:n, o_y:o_y + ny].copy()
+        # palm outputs at t_k (start of each step), from the states of the rows
+        y_start = np.vstack([self.y[None, :], ys[:-1]]) if n else np.zeros((0, ny))
+        xp = R[:n, nu + ix.start:nu + ix.stop]
+        # einsum, not @: a threaded BLAS gemm here leaves OpenBLAS threads spinning on the
+        # other core for the next block's loop (measured: 8.5x instead of 11.8x real time)
+        up = np.einsum("kj,ij->ki", y_start, mp["S_yp"]) + np.einsum("kj,ij->ki", points, mp["S_ep"])
+        zs = np.einsum("kj,ij->ki", xp, mp["Cp"]) + np.einsum("kj,ij->ki", up, mp["Dp"])
+        if n:
+            qn = R[n, nu:nu + nq]
+            palm.x = qn[ix].copy()
+            self._y_prev = ys[-2].copy() if n > 1 else self.y.copy()
+            self.y = ys[-1].copy()
+            self._zp_prev = zs[-1].copy()
+        return ys, zs
+
+    def _advance_coupled_loop(self, n: int, held: np.ndarray, t_start: float):
+        """Reference for _advance_coupled: the same coupling, one numpy operation at a time."""
+        dt, fmu, u, palm = self.dt, self.fmu, self._fmu_u, self.palm
+        ys = np.empty((n, len(self.y)))
+        up = np.zeros(len(palm.input_names))
+        zs = np.empty((n, len(palm.output_names)))
+        # The palm's outputs at t_k take point values of the handle signals at t_k.
+        points = self.source.sample(t_start + dt * np.arange(n)) if self._palm_in_src else None
+        for i in range(n):
+            t = self.t0 + (self.k + i) * dt
+            h = held[i]
+            for si, j in self._src_to_fmu:
+                u[j] = h[si]
+            # Palm outputs at t_k use the FMU's output at t_k (the FMU is strictly proper, so
+            # this is no algebraic loop even though the palm's acceleration has feedthrough).
+            y_mid = 1.5 * self.y - 0.5 * self._y_prev
+            for pi, fj in self._palm_in_fmu:
+                up[pi] = self.y[fj]
+            for pi, si in self._palm_in_src:
+                up[pi] = points[i, si]
+            zp = palm.outputs(up)
+            zp_prev = zp if self._zp_prev is None else self._zp_prev
+            for pi, j in self._palm_to_fmu:
+                u[j] = 1.5 * zp[pi] - 0.5 * zp_prev[pi]
+            for pi, fj in self._palm_in_fmu:
+                up[pi] = y_mid[fj]
+            for pi, si in self._palm_in_src:
+                up[pi] = h[si]  # held over the step like the FMU's handle inputs
+            palm.step(up, dt)
+            self._zp_prev = zp
+            fmu.set_inputs(u)
+            fmu.do_step(t, dt)
+            self._y_prev = self.y
+            self.y = fmu.get_outputs().copy()
+            ys[i] = self.y
+            zs[i] = zp  # palm outputs at t_k (start of the step)
+        return ys, zs
 
 
 def simulate(fmu: FingerFmu, source: HandleSource, duration_s: float, dt: float = DEFAULT_DT,

@@ -132,3 +132,72 @@ def test_handle_sources_are_pluggable(fmu):
         assert np.max(np.abs(other["distal_acc_y"] - y0)) < tol * np.max(np.abs(y0))
     # the block's held value is the same mid-step drive value as the callable's
     assert np.max(np.abs(ssh["distal_acc_y"] - fn["distal_acc_y"])) < 1e-12 * np.max(np.abs(y0))
+
+
+# -- the master loop: one linear map per step, and the same loop compiled from C ----------------
+def _use_master(monkeypatch, master):
+    import shutil
+    from fingervib import master_kernel
+    if master == "native" and shutil.which("gcc") is None and shutil.which("cc") is None:
+        pytest.skip("no C compiler")
+    monkeypatch.setenv("FINGERVIB_MASTER", master)
+    monkeypatch.setattr(master_kernel, "_cache", {})
+
+
+@pytest.mark.parametrize("master", ["python", "native"])
+def test_coupled_linear_map_reproduces_the_step_by_step_loop(fmu, master, monkeypatch):
+    """_advance_coupled (palm coupling as one matrix per step, in Python or C) against
+    _advance_coupled_loop (the coupling written out one signal at a time), over blocks of
+    1, 7 and 300 steps so the hand-over between blocks is exercised: equal to round-off."""
+    _use_master(monkeypatch, master)
+    res = {}
+    for impl in ("map", "loop"):
+        run = cosim._Run(fmu, cosim.SineHandle(180.0, [0.3, 1.0, -0.2j]),
+                         {"grip_force_N_static": 25.0}, palm_block(), None, cosim.DEFAULT_DT)
+        if impl == "loop":
+            run._advance_coupled = run._advance_coupled_loop
+        parts = [run.advance(n) for n in (1, 7, 300)]
+        res[impl] = (np.vstack([p[1] for p in parts]), np.vstack([p[2] for p in parts]))
+    for a, b in zip(res["map"], res["loop"]):
+        scale = np.abs(b).max(axis=0)
+        scale[scale == 0] = 1.0
+        assert (np.abs(a - b) / scale).max() <= 1e-12
+
+
+def test_open_loop_master_in_c_equals_the_python_loop_bit_for_bit(fmu, monkeypatch):
+    ys = {}
+    for master in ("python", "native"):
+        _use_master(monkeypatch, master)
+        ys[master] = cosim.simulate(fmu, cosim.SineHandle(90.0, [1.0, 0.5j, 0.0]), 0.02,
+                                    parameters={"grip_force_N_static": 30.0}).y
+    assert np.array_equal(ys["python"], ys["native"])  # the same FMI calls with the same values
+
+
+def test_master_mode_is_validated(monkeypatch):
+    from fingervib import master_kernel
+    monkeypatch.setenv("FINGERVIB_MASTER", "fortran")
+    with pytest.raises(master_kernel.KernelError, match="FINGERVIB_MASTER='fortran'"):
+        master_kernel.kernel()
+
+
+def test_corrupt_kernel_library_in_the_cache_is_rebuilt(tmp_path, monkeypatch):
+    from fingervib import master_kernel
+    _use_master(monkeypatch, "native")
+    lib = master_kernel.library_path(tmp_path)
+    lib.parent.mkdir(parents=True)
+    lib.write_bytes(b"not a shared library")
+    assert master_kernel.kernel(tmp_path) is not None
+    assert lib.read_bytes()[:4] == b"\x7fELF"
+
+
+def test_without_a_compiler_auto_falls_back_and_native_says_why(tmp_path, monkeypatch):
+    from fingervib import master_kernel
+    monkeypatch.setattr(master_kernel.shutil, "which", lambda name: None)
+    monkeypatch.setattr(master_kernel, "_cache", {})
+    monkeypatch.setenv("FINGERVIB_MASTER", "auto")
+    assert master_kernel.kernel(tmp_path) is None
+    assert "no C compiler" in master_kernel.reason_unavailable()
+    monkeypatch.setattr(master_kernel, "_cache", {})
+    monkeypatch.setenv("FINGERVIB_MASTER", "native")
+    with pytest.raises(master_kernel.KernelError, match="no C compiler"):
+        master_kernel.kernel(tmp_path / "other")
