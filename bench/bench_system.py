@@ -1,20 +1,28 @@
-"""Benchmark of the FE finger chain on the coarse FE finger, in one run:
+"""Benchmark of the FE finger chain, in one run, both finger FMUs side by side:
 
-- FMU step cost through fmpy's FMU2Slave (setReal + doStep + getReal), µs/step;
-- co-simulation real-time factor: 1 s of simulated time at 20 kHz, FMU + palm/arm block
-  (the stepped-sine master loop of fingervib.cosim), simulated s per wall s;
-- ROM vs direct cost per frequency: ROM frequency response (eigen form, 1000 frequencies) vs
-  one direct PARDISO solve of the split finger.
+- FMU step cost through fmpy's FMU2Slave (setReal + doStep + getReal per step via
+  ``fingervib.cosim.FingerFmu``), µs/step, for FingerFE.fmu (pythonfmu) and
+  FingerFE_native.fmu (plain C);
+- co-simulation real-time factor: 1 s of simulated time at 20 kHz (``fingervib.cosim.simulate``),
+  the handle-driven finger alone and coupled to the palm/arm block (MCP motion and force
+  exchanged every step), simulated s per wall s (target >= 10);
+- ROM vs direct cost per frequency: ROM frequency response (1000 frequencies) vs one direct
+  PARDISO solve of the split finger.
 
-    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python bench/bench_system.py [--grip 30] [--cache-dir DIR]
+    PYTHONPATH=. python bench/bench_system.py [--preset coarse] [--grip 30] [--cache-dir DIR]
+                                              [--stack STACK.npz] [--master auto|python|native]
 
-The ROM comes from fingervib.system_model.rom_stage (cached; the first run builds it, minutes).
-The machine's load is printed: other processes on a 2-core machine change these numbers.
+The ROM comes from ``fingervib.system_model.rom_stage`` (cached; the first run builds it,
+minutes). ``--stack`` times the FMUs of an existing multi-level ROM stack instead (e.g. the
+one ``fingervib run`` left in ``$FINGERVIB_CACHE/rom/``), at every level and midway between the
+first two, where the FMU steps two levels side by side. Each figure is the best of 5 repeats;
+the machine's load is printed, since other processes on a 2-core machine change these numbers.
 """
 from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 import tempfile
 import time
@@ -25,54 +33,103 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from fingervib import cosim, pipeline, system_model as sm  # noqa: E402
+from fingervib import cosim, master_kernel, pipeline, system_model as sm  # noqa: E402
 from fingervib.cache import StageCache, default_cache_dir  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
+from fmu_src.romdata import load_rom_stack  # noqa: E402
+
+REPEATS = 5
+
+
+def best_of(fn, repeats=REPEATS) -> float:
+    best = np.inf
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t)
+    return best
+
+
+def time_fmu(fmu_path: Path, grip: float, palm, steps: int) -> tuple[float, float, float]:
+    """(µs per FingerFmu step, co-sim wall s open loop, co-sim wall s with the palm block)."""
+    dt = cosim.DEFAULT_DT
+    with cosim.FingerFmu(fmu_path, "bench") as fmu:
+        fmu.initialize({"grip_force_N_static": grip})
+        u = np.zeros(len(fmu.inputs))
+        n = min(steps, 4000) if "native" not in fmu_path.name else steps
+
+        def per_step():
+            for k in range(n):
+                u[1] = 0.01 * (k % 100)
+                fmu.set_inputs(u)
+                fmu.do_step(k * dt, dt)
+                fmu.get_outputs()
+        us = best_of(per_step, 3) / n * 1e6
+        src = cosim.SineHandle(100.0, [0.0, 1.0, 0.0])
+        par = {"grip_force_N_static": grip}
+        slow = "native" not in fmu_path.name  # the pythonfmu FMU: one repeat is enough
+        reps = 1 if slow else REPEATS
+        open_s = best_of(lambda: cosim.simulate(fmu, src, steps * dt, dt, par), reps)
+        palm_s = best_of(lambda: cosim.simulate(fmu, src, steps * dt, dt, par, palm=palm), reps)
+    return us, open_s * 20000 / steps, palm_s * 20000 / steps
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--preset", default="coarse", choices=("coarse", "default", "fine"))
     ap.add_argument("--grip", type=float, default=30.0)
     ap.add_argument("--cache-dir", type=Path, default=None)
-    ap.add_argument("--steps", type=int, default=20000)
+    ap.add_argument("--stack", type=Path, default=None,
+                    help="time the FMUs of this ROM stack (all levels + a midpoint)")
+    ap.add_argument("--steps", type=int, default=20000, help="steps per co-simulation (20000 = 1 s)")
+    ap.add_argument("--master", choices=master_kernel.MODES, default=None,
+                    help="FINGERVIB_MASTER for this run (default: the environment's, else auto)")
     args = ap.parse_args(argv)
-    print(f"load average {os.getloadavg()}, OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}")
+    if args.master:
+        os.environ["FINGERVIB_MASTER"] = args.master
+    kern = master_kernel.kernel()
+    print(f"load average {os.getloadavg()}, OPENBLAS_NUM_THREADS={os.environ.get('OPENBLAS_NUM_THREADS')}, "
+          f"master loop: {'C (fingervib.master_kernel)' if kern is not None else 'Python'}"
+          + (f" ({master_kernel.reason_unavailable()})" if master_kernel.reason_unavailable() else ""))
     cfg = load_config()
     cache_dir = args.cache_dir or default_cache_dir()
-    mesh = pipeline.mesh_stage(cfg, "coarse", cache_dir)
-    factory = lambda: pipeline.linear_model_stage(cfg, mesh, "coarse")  # noqa: E731
+    mesh = pipeline.mesh_stage(cfg, args.preset, cache_dir)
+    factory = lambda: pipeline.linear_model_stage(cfg, mesh, args.preset)  # noqa: E731
     t0 = time.perf_counter()
-    rom = sm.rom_stage(cfg, "coarse", args.grip, StageCache(cache_dir), factory,
+    rom = sm.rom_stage(cfg, args.preset, args.grip, StageCache(cache_dir), factory,
                        recipe=mesh.content_hash())
-    print(f"ROM: {rom.n_states} states, {rom.n_solves} direct solves, errors {rom.error_pct} "
-          f"(% of peak), obtained in {time.perf_counter() - t0:.1f} s "
-          f"(built in {rom.meta.get('rom_seconds')} s when not cached)")
+    print(f"ROM ({args.preset}, {args.grip:g} N, linear FE): {rom.n_states} states, {rom.n_solves} "
+          f"direct solves, errors {rom.error_pct} (% of peak), obtained in "
+          f"{time.perf_counter() - t0:.1f} s (built in {rom.meta.get('rom_seconds')} s when not cached)")
 
+    palm = sm.palm_block(cfg)
     with tempfile.TemporaryDirectory(prefix="bench_system_") as tmp:
-        fmu_path = sm.fmu_stage(sm.rom_stack_file({args.grip: rom}, Path(tmp) / "stack.npz"), tmp)
-        with cosim.FingerFmu(fmu_path, "bench") as fmu:
-            fmu.initialize({"grip_force_N_static": args.grip})
-            u = np.zeros(len(fmu.inputs))
-            dt = cosim.DEFAULT_DT
-            n = args.steps
-            best = np.inf
-            for rep in range(3):
-                t1 = time.perf_counter()
-                for k in range(n):
-                    u[1] = np.sin(k * 0.01)
-                    fmu.set_inputs(u)
-                    fmu.do_step(k * dt, dt)
-                    fmu.get_outputs()
-                best = min(best, (time.perf_counter() - t1) / n * 1e6)
-            print(f"FMU step through fmpy (setReal+doStep+getReal, {fmu_path.stat().st_size // 1024} kB FMU, "
-                  f"{rom.n_states + 12} states incl. integrators): {best:.1f} µs/step")
-            src = cosim.SineHandle(100.0, [0.0, 1.0, 0.0])
-            palm = sm.palm_block(cfg)
-            t1 = time.perf_counter()
-            cosim.simulate(fmu, src, 1.0, dt, {"grip_force_N_static": args.grip}, palm=palm)
-            wall = time.perf_counter() - t1
-            print(f"co-simulation 1 s at 20 kHz with the palm/arm block: {wall:.2f} s wall, "
-                  f"real-time factor {1.0 / wall:.2f} (>1: faster than real time)")
+        if args.stack:
+            stack_path = args.stack
+            stack = load_rom_stack(stack_path)
+            levels = [float(g) for g in stack.grip_levels_N]
+            grips = levels + ([0.5 * (levels[0] + levels[1])] if len(levels) > 1 else [])
+            states = {g: str(stack.A[j].shape[0]) for j, g in enumerate(levels)}
+            if len(levels) > 1:  # the midpoint steps both neighbours
+                states[grips[-1]] = f"{stack.A[0].shape[0]}+{stack.A[1].shape[0]}"
+            print(f"FMUs of {stack_path}: levels {levels} N")
+        else:
+            stack_path = sm.rom_stack_file({args.grip: rom}, Path(tmp) / "stack.npz")
+            grips, states = [args.grip], {args.grip: str(rom.n_states)}
+        fmus = [sm.fmu_stage(stack_path, tmp)]
+        if shutil.which("gcc") or shutil.which("cc"):
+            fmus.append(sm.native_fmu_stage(stack_path, tmp))
+        else:
+            print("no C compiler: FingerFE_native.fmu not measured")
+        print(f"\n{'FMU':<22}{'grip N':>7}{'ROM states':>11}{'us/step':>9}"
+              f"{'1 s open loop':>15}{'RT x':>7}{'1 s with palm':>15}{'RT x':>7}")
+        for fmu_path in fmus:
+            for g in grips:
+                us, wall_open, wall_palm = time_fmu(fmu_path, g, palm, args.steps)
+                print(f"{fmu_path.name:<22}{g:>7g}{states[g]:>11}{us:>9.1f}{wall_open:>13.3f} s"
+                      f"{1 / wall_open:>7.1f}{wall_palm:>13.3f} s{1 / wall_palm:>7.1f}")
+        print("(+12 integrator states in each FMU; 'RT x' = simulated s per wall s, target >= 10; "
+              "us/step of the pythonfmu FMU over 4000 steps, its co-simulations timed once)")
 
     split = __import__("fe_core.split", fromlist=["x"]).split_finger_model(factory(), cfg.palm_arm.mass_kg)
     t1 = time.perf_counter()
@@ -83,8 +140,8 @@ def main(argv=None) -> int:
     t1 = time.perf_counter()
     rom.frequency_response(f)
     t_rom = (time.perf_counter() - t1) / f.size
-    print(f"direct solve of the split finger ({split.model.n_dof} DOF): {t_direct * 1e3:.0f} ms/frequency; "
-          f"ROM: {t_rom * 1e6:.1f} µs/frequency; ratio {t_direct / t_rom:.0f}×")
+    print(f"\ndirect solve of the split finger ({split.model.n_dof} DOF): {t_direct * 1e3:.0f} ms/frequency; "
+          f"ROM: {t_rom * 1e6:.1f} µs/frequency; ratio {t_direct / t_rom:.0f}× (target >= 1000)")
     return 0
 
 
