@@ -204,3 +204,71 @@ def test_fmu_ships_its_sources(modal_fmu):
             f"resources/{native_fmu.DATA_FILE}"} <= names
     assert any(n.startswith("binaries/") and n.endswith((".so", ".dll", ".dylib")) for n in names)
     assert not any(n.endswith(".py") for n in names)  # no Python inside
+
+
+C_HOST = r"""
+/* A minimal FMI 2.0 co-simulation host in C: no Python anywhere in the process. */
+#include <dlfcn.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include "fmi2Functions.h"
+static void logger(fmi2ComponentEnvironment e, fmi2String n, fmi2Status s, fmi2String c, fmi2String m, ...) {
+    fprintf(stderr, "[%d] %s\n", (int)s, m);
+}
+int main(int argc, char **argv) {  /* lib guid resources_uri grip steps */
+    void *h = dlopen(argv[1], RTLD_NOW);
+    if (!h) { fprintf(stderr, "%s\n", dlerror()); return 2; }
+    fmi2InstantiateTYPE *inst = (fmi2InstantiateTYPE *)dlsym(h, "fmi2Instantiate");
+    fmi2SetupExperimentTYPE *setup = (fmi2SetupExperimentTYPE *)dlsym(h, "fmi2SetupExperiment");
+    fmi2EnterInitializationModeTYPE *enter = (fmi2EnterInitializationModeTYPE *)dlsym(h, "fmi2EnterInitializationMode");
+    fmi2ExitInitializationModeTYPE *exit_ = (fmi2ExitInitializationModeTYPE *)dlsym(h, "fmi2ExitInitializationMode");
+    fmi2SetRealTYPE *set = (fmi2SetRealTYPE *)dlsym(h, "fmi2SetReal");
+    fmi2GetRealTYPE *get = (fmi2GetRealTYPE *)dlsym(h, "fmi2GetReal");
+    fmi2DoStepTYPE *step = (fmi2DoStepTYPE *)dlsym(h, "fmi2DoStep");
+    fmi2FreeInstanceTYPE *freei = (fmi2FreeInstanceTYPE *)dlsym(h, "fmi2FreeInstance");
+    fmi2CallbackFunctions cb = {logger, calloc, free, NULL, NULL};
+    fmi2Component c = inst("c_host", fmi2CoSimulation, argv[2], argv[3], &cb, fmi2False, fmi2False);
+    if (!c) return 3;
+    fmi2ValueReference vr_grip = 6, vin[6] = {0, 1, 2, 3, 4, 5}, vout[13];
+    double grip = atof(argv[4]), u[6], y[13];
+    int n = atoi(argv[5]), k, i;
+    for (i = 0; i < 13; i++) vout[i] = 7 + i;
+    if (setup(c, fmi2False, 0.0, 0.0, fmi2False, 0.0) || set(c, &vr_grip, 1, &grip) || enter(c) || exit_(c)) return 4;
+    for (k = 0; k < n; k++) {
+        for (i = 0; i < 6; i++) u[i] = (double)((k * (i + 3)) % 17) - 8.0;  /* a fixed input pattern */
+        if (set(c, vin, 6, u) || step(c, k * 5e-5, 5e-5, fmi2True) || get(c, vout, 13, y)) return 5;
+        for (i = 0; i < 13; i++) printf("%.17g%c", y[i], i == 12 ? '\n' : ' ');
+    }
+    freei(c);
+    return 0;
+}
+"""
+
+
+def test_a_c_program_without_python_runs_the_fmu(modal_stack_path, modal_fmu, tmp_path):
+    """'Loads in non-Python FMI tools': a C host (dlopen, FMI 2.0 calls) steps the FMU; its
+    outputs match the reference stepper fed the same inputs."""
+    import subprocess
+    from fmu_src.native_fmu import fmi_headers_dir
+    src, exe = tmp_path / "host.c", tmp_path / "host"
+    src.write_text(C_HOST)
+    subprocess.run(["gcc", "-O1", "-I", str(fmi_headers_dir()), str(src), "-o", str(exe), "-ldl"],
+                   check=True, capture_output=True)
+    unz = tmp_path / "fmu"
+    with zipfile.ZipFile(modal_fmu) as z:
+        z.extractall(unz)
+    lib = next((unz / "binaries").glob("*/FingerFE_native.*"))
+    from fmpy import read_model_description
+    guid = read_model_description(str(modal_fmu)).guid
+    n = 300
+    r = subprocess.run([str(exe), str(lib), guid, (unz / "resources").as_uri(), "37.5", str(n)],
+                       capture_output=True, text=True, timeout=60, env={"PATH": "/usr/bin:/bin"})
+    assert r.returncode == 0, r.stderr
+    y = np.array([[float(v) for v in line.split()] for line in r.stdout.splitlines()])
+    k = np.arange(n)[:, None]
+    us = ((k * (np.arange(6) + 3)) % 17 - 8.0).astype(float)
+    ref_stepper = GripStepper(romdata.load_rom_stack(modal_stack_path), 37.5)
+    ref = np.array([ref_stepper.step(u, DT) for u in us])
+    assert y.shape == ref.shape
+    assert scaled_error(y, ref) <= 1e-9
