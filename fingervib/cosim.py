@@ -544,18 +544,15 @@ class _Run:
         ny, nu, ne = len(self.y), len(self._fmu_u), len(self.source.names)
         zsel = sorted({pi for pi, _ in self._palm_to_fmu})      # palm outputs feeding the FMU
         ysel = sorted({fj for _, fj in self._palm_in_fmu})      # FMU outputs feeding the palm
-        S_yp = np.zeros((nup, ny))
-        for pi, fj in self._palm_in_fmu:
-            S_yp[pi, fj] = 1.0
-        S_ep = np.zeros((nup, ne))
-        for pi, si in self._palm_in_src:
-            S_ep[pi, si] = 1.0
-        S_pf = np.zeros((nu, nz))
-        for pi, j in self._palm_to_fmu:
-            S_pf[j, pi] = 1.0
-        S_ef = np.zeros((nu, ne))
-        for si, j in self._src_to_fmu:
-            S_ef[j, si] = 1.0
+        def selection(shape, pairs):  # S[row, col] = 1 for each (row, col)
+            S = np.zeros(shape)
+            for r, c in pairs:
+                S[r, c] = 1.0
+            return S
+        S_yp = selection((nup, ny), self._palm_in_fmu)          # palm inputs <- FMU outputs
+        S_ep = selection((nup, ne), self._palm_in_src)          # palm inputs <- source
+        S_pf = selection((nu, nz), [(j, pi) for pi, j in self._palm_to_fmu])   # FMU <- palm
+        S_ef = selection((nu, ne), [(j, si) for si, j in self._src_to_fmu])    # FMU <- source
         nzs, nys = len(zsel), len(ysel)
         ix = slice(0, nx)
         iz = slice(nx, nx + nzs)

@@ -118,13 +118,9 @@ _BLAS_NAMES = (("openblas_set_num_threads", "openblas_get_num_threads"),
 
 def _openblas_controls():
     """(set, get) entry points of every OpenBLAS loaded in this process (Linux /proc maps)."""
+    from fmu_src.stepper import openblas_libraries
     out = []
-    try:
-        with open("/proc/self/maps") as fh:
-            libs = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and ".so" in ln})
-    except OSError:
-        return out
-    for lib in libs:
+    for lib in openblas_libraries():
         try:
             h = ctypes.CDLL(lib)
         except OSError:

@@ -74,6 +74,15 @@ class GripOutOfRangeError(ValueError):
     """The requested static grip is outside the computed grip levels."""
 
 
+def openblas_libraries() -> list[str]:
+    """Paths of the OpenBLAS libraries loaded in this process ([] where /proc/self/maps is missing)."""
+    try:
+        with open("/proc/self/maps") as fh:
+            return sorted({line.split()[-1] for line in fh if "openblas" in line.lower() and ".so" in line})
+    except OSError:
+        return []
+
+
 def pin_blas_threads(n: int = 1) -> list[str]:
     """Limit every OpenBLAS already loaded in this process to ``n`` threads.
 
@@ -83,14 +92,9 @@ def pin_blas_threads(n: int = 1) -> list[str]:
     not installed here). Returns the libraries pinned; a no-op where /proc/self/maps is missing.
     """
     pinned = []
-    try:
-        with open("/proc/self/maps") as fh:
-            libs = sorted({line.split()[-1] for line in fh if "openblas" in line.lower() and ".so" in line})
-    except OSError:
-        return pinned
     names = ("openblas_set_num_threads", "scipy_openblas_set_num_threads64_",
              "scipy_openblas_set_num_threads", "openblas_set_num_threads64_")
-    for lib in libs:
+    for lib in openblas_libraries():
         try:
             handle = ctypes.CDLL(lib)
         except OSError:
