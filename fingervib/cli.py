@@ -29,7 +29,9 @@ VERBS: dict[str, tuple[str, str]] = {
               "fingervib sweep --grip 30 --preset coarse --out out/"),
     "calibrate": ("Calibrate densities, soft-tissue stiffness and damping against the paper's "
                   "30 N results.", "fingervib calibrate --preset default --out out/"),
-    "build-fmu": ("Build FingerFE.fmu from the reduced models of the preloaded finger.",
+    "build-fmu": ("Build FingerFE.fmu (pythonfmu) and, where gcc is installed, FingerFE_native.fmu "
+                  "(the same model in plain C, no Python needed by the FMI tool) from the reduced "
+                  "models of the preloaded finger.",
                   "fingervib build-fmu --preset coarse --out out/"),
     "cosim": ("Co-simulate shaker + finger FMU + palm/arm with fmpy and compare with the direct "
               "harmonic solve.", "fingervib cosim --preset coarse --out out/"),
