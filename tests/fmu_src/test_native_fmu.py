@@ -272,3 +272,25 @@ def test_a_c_program_without_python_runs_the_fmu(modal_stack_path, modal_fmu, tm
     ref = np.array([ref_stepper.step(u, DT) for u in us])
     assert y.shape == ref.shape
     assert scaled_error(y, ref) <= 1e-9
+
+
+@pytest.mark.skipif(shutil.which("cmake") is None, reason="cmake is not installed")
+def test_sources_rebuild_the_binary_with_fmpy(modal_fmu, tmp_path):
+    """The FMU's sources/ and SourceFiles are complete: fmpy's build_platform_binary (CMake)
+    compiles them into a binary that steps exactly like the shipped one."""
+    from fmpy.build import build_platform_binary
+    unz = tmp_path / "unz"
+    with zipfile.ZipFile(modal_fmu) as z:
+        z.extractall(unz)
+    shutil.rmtree(unz / "binaries")
+    (tmp_path / "build").mkdir()
+    build_platform_binary(str(unz.resolve()), build_dir=str(tmp_path / "build"))
+    rebuilt = tmp_path / "rebuilt.fmu"
+    with zipfile.ZipFile(rebuilt, "w") as z:
+        for p in unz.rglob("*"):
+            if p.is_file():
+                z.write(p, p.relative_to(unz).as_posix())
+    us = np.random.default_rng(11).standard_normal((200, 6))
+    with FingerFmu(rebuilt, "rebuilt") as fr, FingerFmu(modal_fmu, "shipped") as fs:
+        a, b = run(fr, 33.0, us, np.full(200, DT)), run(fs, 33.0, us, np.full(200, DT))
+    assert scaled_error(a, b) <= 1e-12  # another compiler flag set may round differently
