@@ -1,20 +1,20 @@
-"""Benchmark: what a compiled (C) finger FMU could reach behind fingervib's fmpy master loop.
+"""Benchmark: the floor of a master loop in Python calling a C FMU through ctypes.
 
     python bench/bench_master_floor.py [--states 100 200 400] [--steps 20000]
 
-The pythonfmu FMU costs ~55 µs per communication step (``bench/bench_system.py``), ten times
-the 5 µs that 10× real time at 20 kHz allows. This script answers the next question for the
-Python-free FMU: with the FMI calls in C, how fast is the same master loop? It compiles (gcc,
-into a temporary directory) ``fmi2SetReal``, ``fmi2DoStep`` and ``fmi2GetReal`` with the FMI 2
-signatures. They step a stable modal model (the vector-fitted ROM in real 2×2-block form, n
-states, m inputs, p outputs):
+Written before the native FMU existed, to see what a C FMU could reach behind a Python master
+loop; ``bench/bench_system.py`` now measures the real ones (FingerFE_native.fmu, and the
+master loop in C from ``fingervib.master_kernel``). This script compiles (gcc, into a temporary
+directory) ``fmi2SetReal``, ``fmi2DoStep`` and ``fmi2GetReal`` with the FMI 2 signatures,
+stepping a stable modal model (real 2×2 blocks, n states, m inputs, p outputs):
 
     x_k+1 = blockdiag(Ad) x_k + Bd u_k,   y = C x_k+1      (dense Bd, C)
 
-It then calls them through ctypes the way ``fingervib.cosim._Run.advance``'s fast path calls
-the FMU: preallocated ctypes buffers, three calls per step. It prints, for each state count, side by
-side: the C step alone, the full loop, and the real-time factor for 1 s at 20 kHz. The
-dynamics are a stand-in (random stable blocks): the cost depends only on n, m and p.
+and calls them from Python through ctypes with preallocated buffers, three calls per step, the
+way ``fingervib.cosim`` does when the C master loop is unavailable (``FINGERVIB_MASTER=python``).
+It prints, for each state count, side by side: the C step alone, the full loop, and the
+real-time factor for 1 s at 20 kHz. The dynamics are a stand-in (random stable blocks): the
+cost depends only on n, m and p.
 
 Needs gcc; prints the machine's load, since other processes change these numbers several-fold.
 """
