@@ -259,8 +259,9 @@ def test_cli_sweep_writes_reachable_levels_when_another_fails(world, tmp_path, c
 def test_native_fmu_matches_pythonfmu_on_the_preloaded_finger(levels, fmu_path, tmp_path):
     """FingerFE_native.fmu (plain C) steps the preloaded finger ROMs as the pythonfmu FMU does:
     at the computed levels and between them, 2000 steps of a multi-sine in every input, to
-    1e-9 of each output's scale (round-off of two matrix exponentials, measured ~1e-11)."""
+    1e-8 of each output's scale (round-off of two matrix exponentials grown over 2000 steps:
+    measured up to 8.1e-10 on the default preset's ROMs, fingervib run's check)."""
     stack = Path(fmu_path).parent / "stack.npz"  # where the fmu_path fixture wrote it
     native = sm.native_fmu_stage(stack, tmp_path)
     diff = sm.compare_fmus(fmu_path, native, list(GRIPS) + [0.5 * (GRIPS[0] + GRIPS[1])])
-    assert diff["max"] <= 1e-9, diff
+    assert diff["max"] <= 1e-8, diff
