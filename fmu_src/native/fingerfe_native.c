@@ -35,6 +35,9 @@
  *
  * Data: resources/fingerfe_native.bin, written by fmu_src/native_fmu.py (format there).
  */
+#if !defined(_WIN32) && !defined(_POSIX_C_SOURCE)
+#define _POSIX_C_SOURCE 200112L  /* posix_memalign */
+#endif
 #include <math.h>
 #include <stdarg.h>
 #include <stdint.h>
@@ -50,6 +53,27 @@
 #define CACHE_SIZE 4
 #define DT_RTOL 1e-9
 #define MAX_BLOCK 64
+
+/* The arrays a step streams through (C, the step operator, z, xn) start on 64-byte cache-line
+ * boundaries: with malloc's 16-byte alignment the step cost varied 2.7-4.8 us from one instance
+ * to the next inside a Python host (a few aligned instances still start slow, ~5 us). */
+#if defined(_WIN32)
+#include <malloc.h>
+static void *acalloc(size_t n, size_t size) {
+    void *p = _aligned_malloc(n * size + 64, 64);
+    if (p) memset(p, 0, n * size + 64);
+    return p;
+}
+static void afree(void *p) { if (p) _aligned_free(p); }
+#else
+static void *acalloc(size_t n, size_t size) {
+    void *p = NULL;
+    if (posix_memalign(&p, 64, n * size + 64) != 0) return NULL;
+    memset(p, 0, n * size + 64);
+    return p;
+}
+static void afree(void *p) { free(p); }
+#endif
 
 /* -------------------------------------------------------------------------------------------- */
 /* ROM data as read from the resource file                                                      */
@@ -310,10 +334,10 @@ static int expm_small(int N, double *M) {
 static void free_model(Model *m) {
     int i;
     if (!m) return;
-    for (i = 0; i < CACHE_SIZE; i++) free(m->disc[i].val);
+    for (i = 0; i < CACHE_SIZE; i++) afree(m->disc[i].val);
     free(m->bsize); free(m->boff); free(m->aoff); free(m->voff); free(m->nc); free(m->coff);
     free(m->colidx); free(m->bk); free(m->kofs);
-    free(m->col); free(m->A); free(m->B); free(m->Ct); free(m->Dv); free(m->Dd);
+    free(m->col); free(m->A); free(m->B); afree(m->Ct); free(m->Dv); free(m->Dd);
     free(m);
 }
 
@@ -356,7 +380,7 @@ static Model *build_model(Instance *c, double grip) {
     m->coff = (int *)calloc(m->nblk + 1, sizeof(int));
     m->col = (int *)calloc((size_t)m->nblk * m->nw + 1, sizeof(int));
     m->B = (double *)calloc((size_t)m->n * R->m_rom, sizeof(double));
-    m->Ct = (double *)calloc((size_t)m->n * m->P, sizeof(double));
+    m->Ct = (double *)acalloc((size_t)m->n * m->P, sizeof(double));
     m->Dv = (double *)calloc((size_t)(R->r + 1) * m->P, sizeof(double));
     m->Dd = (double *)calloc((size_t)(R->r + 1) * m->P, sizeof(double));
     {
@@ -441,7 +465,7 @@ static Model *build_model(Instance *c, double grip) {
     }
     for (i = 0; i < CACHE_SIZE; i++) {
         m->disc[i].dt = -1.0;
-        m->disc[i].val = (double *)calloc((size_t)m->voff[m->nblk] + 1, sizeof(double));
+        m->disc[i].val = (double *)acalloc((size_t)m->voff[m->nblk] + 1, sizeof(double));
     }
     return m;
 }
@@ -537,7 +561,7 @@ static void set_start_values(Instance *c) {
 static void drop_model(Instance *c) {
     free_model(c->model);
     c->model = NULL;
-    free(c->z); free(c->xn);
+    afree(c->z); afree(c->xn);
     c->z = c->x = c->w = c->xn = NULL;
     c->last_disc = -1;
 }
@@ -549,10 +573,10 @@ static int use_model(Instance *c, double grip) {
     if (!m) return 0;
     drop_model(c);
     c->model = m;
-    c->z = (double *)calloc(m->n + m->nw + 1, sizeof(double));  /* z[n + nw] = 0: ELL padding */
+    c->z = (double *)acalloc(m->n + m->nw + 1, sizeof(double));  /* z[n + nw] = 0: ELL padding */
     c->x = c->z;
     c->w = c->z + m->n;
-    c->xn = (double *)calloc(m->n + 1, sizeof(double));
+    c->xn = (double *)acalloc(m->n + 1, sizeof(double));
     return 1;
 }
 
@@ -572,7 +596,7 @@ static void outputs_of(const Model *m, int r, const double *x, const double *v, 
         const double *ck = Ct + c0;
         for (k = 0; k < n; k++, ck += P) {
 #ifdef __GNUC__
-            ck = (const double *)__builtin_assume_aligned(ck, 16);  /* malloc: 16-byte aligned, P % 8 == 0 */
+            ck = (const double *)__builtin_assume_aligned(ck, 64);  /* acalloc: 64-byte aligned, P % 8 == 0 */
 #endif
             const double xk = x[k];
             for (i = 0; i < 8; i++) acc[i] += ck[i] * xk;
