@@ -767,6 +767,11 @@ def fmu_in_out(stack: Path, out: Path) -> Path:
     return fmu
 
 
+#: largest output difference (of each output's scale) the native FMU may show against the
+#: pythonfmu one; measured: up to 8.1e-10 on the default finger ROMs (round-off of two expm's)
+NATIVE_FMU_TOLERANCE = 1e-6
+
+
 def native_fmu_in_out(stack: Path, out: Path, python_fmu: Path, grips) -> dict:
     """Build and validate FingerFE_native.fmu in ``out`` (unless the one there was built from
     ``stack``) and check it against the pythonfmu FMU at every grip level and midway between
@@ -788,19 +793,30 @@ def native_fmu_in_out(stack: Path, out: Path, python_fmu: Path, grips) -> dict:
     if shutil.which("gcc") is None and shutil.which("cc") is None:
         log("native FMU skipped: no C compiler (gcc) on this machine")
         return {"built": False, "reason": "no C compiler (gcc) found"}
+    import build_fmu
+
     t0 = time.perf_counter()
-    fmu = sm.native_fmu_stage(stack, out)
+    # The pythonfmu FMU is the run's product; a native FMU that cannot be built or that
+    # disagrees with it is reported and left out, it does not fail the run.
+    try:
+        fmu = sm.native_fmu_stage(stack, out)
+    except (build_fmu.BuildError, RuntimeError) as exc:
+        log(f"warning: native FMU not built: {exc}")
+        return {"built": False, "reason": str(exc)}
     levels = sorted(float(g) for g in grips)
     check_grips = levels + ([0.5 * (levels[0] + levels[1])] if len(levels) > 1 else [])
     diff = sm.compare_fmus(python_fmu, fmu, check_grips)
+    if not diff["max"] <= NATIVE_FMU_TOLERANCE:
+        fmu.unlink(missing_ok=True)
+        reason = (f"FingerFE_native.fmu differed from {python_fmu.name} by {diff['max']:.3g} of an "
+                  f"output's scale (limit {NATIVE_FMU_TOLERANCE:g}); it was deleted")
+        log(f"warning: {reason}")
+        return {"built": False, "reason": reason, "max_output_difference_vs_pythonfmu": diff}
     entry = {"built": True, "fmu": fmu.name, "stack": stack.name,
              "max_output_difference_vs_pythonfmu": diff,
              "check_steps": 2000, "wall_s": round(time.perf_counter() - t0, 2)}
     log(f"native FMU: {fmu} (vs pythonfmu over 2000 steps: max output difference "
         f"{diff['max']:.2g} of each output's scale)")
-    if not diff["max"] <= 1e-6:
-        raise RuntimeError(f"{fmu} differs from {python_fmu} by {diff['max']:.3g} of an output's "
-                           "scale (limit 1e-6): the native FMU is wrong, do not use it")
     atomic_write_text(stamp, json.dumps(entry, indent=1))
     return entry
 

@@ -253,3 +253,28 @@ def test_native_fmu_is_checked_against_pythonfmu_and_cached(tmp_path, monkeypatc
     entry = pipeline.native_fmu_in_out(stack, tmp_path / "other", py_fmu, (10.0, 30.0, 50.0))
     assert entry == {"built": False, "reason": "no C compiler (gcc) found"}
     assert any("no C compiler" in m for m in messages)
+
+
+def test_a_native_fmu_that_disagrees_or_fails_is_left_out_not_fatal(tmp_path, monkeypatch):
+    import shutil
+
+    import build_fmu
+    from fingervib import pipeline, system_model as sm
+    from tests.fmu_src.synthetic_rom import write_synthetic_stack
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc is not installed")
+    stack = write_synthetic_stack(tmp_path / "stack_def.npz")
+    py_fmu = build_fmu.build_fmu(stack, tmp_path)
+    messages = []
+    monkeypatch.setattr(pipeline, "log", messages.append)
+    monkeypatch.setattr(sm, "compare_fmus", lambda a, b, g: {"10": 0.3, "max": 0.3})
+    entry = pipeline.native_fmu_in_out(stack, tmp_path, py_fmu, (10.0, 30.0, 50.0))
+    assert entry["built"] is False and "differed" in entry["reason"] and "limit 1e-06" in entry["reason"]
+    assert not (tmp_path / "FingerFE_native.fmu").exists()
+    assert any(m.startswith("warning:") for m in messages)
+
+    def broken(stack, out):
+        raise build_fmu.BuildError("compiling fingerfe_native.c failed: (test)")
+    monkeypatch.setattr(sm, "native_fmu_stage", broken)
+    entry = pipeline.native_fmu_in_out(stack, tmp_path, py_fmu, (10.0, 30.0, 50.0))
+    assert entry == {"built": False, "reason": "compiling fingerfe_native.c failed: (test)"}
