@@ -453,10 +453,7 @@ def compare_fmus(fmu_a, fmu_b, grips_N, n_steps: int = 2000, dt: float | None = 
             for f in (fa, fb):
                 f.initialize({"grip_force_N_static": float(g)})
                 y = np.empty((n_steps, len(f.outputs)))
-                for k in range(n_steps):
-                    f.set_inputs(U[k])
-                    f.do_step(t[k], dt)
-                    y[k] = f.get_outputs()
+                f.run_block(U, 0.0, dt, y)
                 ys.append(y)
             scale = np.abs(ys[0]).max(axis=0)
             scale[scale == 0] = 1.0
