@@ -49,6 +49,9 @@ DEFAULT_PALM_TO_FMU = {f"palm_acc_{a}": f"mcp_acc_{a}" for a in AXES}
 
 
 _STATUS = {0: "ok", 1: "warning", 2: "discard", 3: "error", 4: "fatal", 5: "pending"}
+# the empty coupling of an open-loop run_rows (no product after the FMU's step)
+_NO_MAP = np.zeros((0, 0))
+_NO_MAP_CSR = (np.zeros(1, np.intc), np.zeros(0, np.intc), np.zeros(0))
 
 
 class CosimError(RuntimeError):
@@ -180,38 +183,63 @@ class FingerFmu:
         return self._out_np
 
     def run_block(self, U: np.ndarray, t0: float, dt: float, Y: np.ndarray) -> None:
-        """Step ``len(U)`` times from ``t0``: row i of ``U`` (C-contiguous float64, one column per
+        """Step ``len(U)`` times from ``t0``: row i of ``U`` (float64, one column per
         ``io_inputs``) is held over step i, and the ``io_outputs`` at its end are written into
-        row i of ``Y``. Three FMI calls per step and nothing else: this loop is what bounds the
-        co-simulation's real-time factor. A failing call raises CosimError naming the step; the
-        rows before it are filled."""
-        n = U.shape[0]
-        if (U.dtype != np.float64 or Y.dtype != np.float64 or not U.flags.c_contiguous
-                or not Y.flags.c_contiguous or U.shape[1:] != (self._n_in,)
-                or Y.shape[0] < n or Y.shape[1:] != (self._n_out,)):
-            raise ValueError("run_block needs C-contiguous float64 U (n, inputs) and Y (n, outputs)")
+        row i of ``Y``. A failing call raises CosimError naming the step; the rows before it
+        are filled."""
+        n, ni, no = U.shape[0], self._n_in, self._n_out
+        if U.shape[1:] != (ni,) or Y.shape[0] < n or Y.shape[1:] != (no,):
+            raise ValueError(f"run_block needs U (n, {ni}) and Y (n, {no}), got {U.shape}, {Y.shape}")
+        R = np.empty((n, ni + no))
+        R[:, :ni] = U
+        try:
+            self.run_rows(R, n, t0, dt, ni)
+        finally:
+            Y[:n] = R[:, ni:]
+
+    def run_rows(self, R: np.ndarray, n: int, t0: float, dt: float, y_offset: int,
+                 coupling=None) -> None:
+        """The stepping loop of every co-simulation, on the rows of one C-contiguous float64
+        array R: step i holds ``R[i, :inputs]`` and writes the outputs to
+        ``R[i, y_offset:y_offset + outputs]``; with ``coupling = (M, (rowptr, cols, vals))``
+        (M dense, its CSR beside it) it then sets ``R[i + 1, :len(M)] = M @ R[i, inputs:]``
+        (``_Run._advance_coupled``; R needs n + 1 rows). Three FMI calls per step and that
+        product: this loop bounds the real-time factor, so it runs in C when
+        ``fingervib.master_kernel`` has a compiler, else here. A failing call raises
+        CosimError naming the step; the rows before it are complete."""
+        ni, no = self._n_in, self._n_out
+        rows_needed = n + 1 if coupling is not None else n
+        if (R.dtype != np.float64 or not R.flags.c_contiguous or R.ndim != 2
+                or R.shape[0] < rows_needed or not 0 <= y_offset <= R.shape[1] - no
+                or y_offset < ni):
+            raise ValueError("run_rows needs a C-contiguous float64 R with room for inputs and outputs")
+        M, (rowptr, cols, vals) = coupling if coupling is not None else (_NO_MAP, _NO_MAP_CSR)
         comp = self._component  # fmpy keeps the c_void_p result as an int
         vin, vout = ctypes.addressof(self._in_vr), ctypes.addressof(self._out_vr)
-        ni, no = self._n_in, self._n_out
+        base, w = R.ctypes.data, R.shape[1]
+        names = ("fmi2SetReal", "fmi2DoStep", "fmi2GetReal")
         kern = master_kernel.kernel()
-        if kern is not None:  # the same three calls per step, looped in C
+        if kern is not None:
             which = ctypes.c_int(0)
-            i = kern.fv_run_open(*self._entry_points, comp, vin, ni, vout, no, U.ctypes.data,
-                                 Y.ctypes.data, n, t0, dt, ctypes.byref(which))
+            i = kern.fv_run_rows(*self._entry_points, comp, vin, ni, vout, no, base, n, w,
+                                 y_offset, ni, rowptr.ctypes.data, cols.ctypes.data,
+                                 vals.ctypes.data, M.shape[0], t0, dt, ctypes.byref(which))
             if i >= 0:
-                self._raise_step(("fmi2SetReal", "fmi2DoStep", "fmi2GetReal")[which.value - 1], i,
-                                 t0 + i * dt)
+                self._raise_step(names[which.value - 1], i, t0 + i * dt)
             return
         set_real, do_step, get_real = self._p_set_real, self._p_do_step, self._p_get_real
-        u0, us = U.ctypes.data, U.strides[0]
-        y0, ys = Y.ctypes.data, Y.strides[0]
+        stride, y_off = R.strides[0], y_offset * R.itemsize
+        tail, head = R[:, ni:], R[:, :M.shape[0]]
         for i in range(n):
-            if set_real(comp, vin, ni, u0 + i * us) > 1:
-                self._raise_step("fmi2SetReal", i, t0 + i * dt)
-            if do_step(comp, t0 + i * dt, dt, 1) > 1:
-                self._raise_step("fmi2DoStep", i, t0 + i * dt)
-            if get_real(comp, vout, no, y0 + i * ys) > 1:
-                self._raise_step("fmi2GetReal", i, t0 + i * dt)
+            row, t = base + i * stride, t0 + i * dt
+            if set_real(comp, vin, ni, row) > 1:
+                self._raise_step(names[0], i, t)
+            if do_step(comp, t, dt, 1) > 1:
+                self._raise_step(names[1], i, t)
+            if get_real(comp, vout, no, row + y_off) > 1:
+                self._raise_step(names[2], i, t)
+            if coupling is not None:
+                np.dot(M, tail[i], out=head[i + 1])
 
     def _raise_step(self, call: str, i: int, t: float):
         raise CosimError(f"doStep at t = {t} s (step {i} of the block) failed: {call} returned an "
@@ -620,40 +648,9 @@ class _Run:
         R[:n, o_e + ne:o_e + 2 * ne] = points
         R[:n - 1, o_e + 2 * ne:o_e + 3 * ne] = held[1:]
         R[:n - 1, o_e + 3 * ne:o_e + 4 * ne] = points[1:]
-        M = mp["M"]
-        tail, head = R[:, nu:], R[:, :nu + nq]
-        set_real, do_step, get_real = fmu._p_set_real, fmu._p_do_step, fmu._p_get_real
-        comp = fmu._component
-        vin, vout = ctypes.addressof(fmu._in_vr), ctypes.addressof(fmu._out_vr)
         if fmu.io_inputs != fmu.inputs or fmu.io_outputs != fmu.outputs:
             raise CosimError("the coupled run needs the FMU's io set to all inputs and outputs")
-        base, stride = R.ctypes.data, R.strides[0]
-        y_off = o_y * R.itemsize
-        t0k = self.t0 + self.k * dt
-        dot = np.dot
-        kern = master_kernel.kernel()
-        if kern is not None:  # the same loop in C (fingervib.master_kernel)
-            which = ctypes.c_int(0)
-            rowptr, cols, vals = mp["M_csr"]
-            i = kern.fv_run_coupled(*fmu._entry_points, comp, vin, nu, vout, ny, base, n, w, o_y,
-                                    nu, rowptr.ctypes.data, cols.ctypes.data, vals.ctypes.data,
-                                    M.shape[0], t0k, dt, ctypes.byref(which))
-            if i >= 0:
-                fmu._raise_step(("fmi2SetReal", "fmi2DoStep", "fmi2GetReal")[which.value - 1], i,
-                                t0k + i * dt)
-            n_py = 0
-        else:
-            n_py = n
-        for i in range(n_py):
-            row = base + i * stride
-            t = t0k + i * dt
-            if set_real(comp, vin, nu, row) > 1:
-                fmu._raise_step("fmi2SetReal", i, t)
-            if do_step(comp, t, dt, 1) > 1:
-                fmu._raise_step("fmi2DoStep", i, t)
-            if get_real(comp, vout, ny, row + y_off) > 1:
-                fmu._raise_step("fmi2GetReal", i, t)
-            dot(M, tail[i], out=head[i + 1])
+        fmu.run_rows(R, n, self.t0 + self.k * dt, dt, o_y, coupling=(mp["M"], mp["M_csr"]))
         ys = R[:n, o_y:o_y + ny].copy()
         # palm outputs at t_k (start of each step), from the states of the rows
         y_start = np.vstack([self.y[None, :], ys[:-1]]) if n else np.zeros((0, ny))

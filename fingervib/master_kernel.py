@@ -6,8 +6,8 @@ small matrix product - costs ~5 µs per step from Python on the 2-core machine t
 on, more than the native finger FMU's step itself; at 20 kHz that alone caps the real-time
 factor near 10. ``native/cosim_kernel.c`` is that loop in C: it calls the FMU's own
 ``fmi2SetReal``/``fmi2DoStep``/``fmi2GetReal`` entry points (so it works with any FMI 2.0 CS FMU,
-the pythonfmu one included) and does the same arithmetic as the Python loops, which stay as the
-fallback and as the reference the tests compare with.
+the pythonfmu one included) and does the same arithmetic as the Python loop of
+``FingerFmu.run_rows``, which stays as the fallback and as the reference the tests compare with.
 
 It is compiled once per source version with gcc (or cc) into ``<cache>/native/`` and loaded with
 ctypes. Choose with ``FINGERVIB_MASTER``: ``auto`` (default: the C loop if it builds, else
@@ -58,11 +58,9 @@ def _load(lib: Path) -> ctypes.CDLL:
     dll = ctypes.CDLL(str(lib))
     vp, sz, lg, dbl = ctypes.c_void_p, ctypes.c_size_t, ctypes.c_long, ctypes.c_double
     pint = ctypes.POINTER(ctypes.c_int)
-    dll.fv_run_open.argtypes = [vp, vp, vp, vp, vp, sz, vp, sz, vp, vp, lg, dbl, dbl, pint]
-    dll.fv_run_open.restype = lg
-    dll.fv_run_coupled.argtypes = [vp, vp, vp, vp, vp, sz, vp, sz, vp, lg, lg, lg, lg,
-                                   vp, vp, vp, lg, dbl, dbl, pint]
-    dll.fv_run_coupled.restype = lg
+    dll.fv_run_rows.argtypes = [vp, vp, vp, vp, vp, sz, vp, sz, vp, lg, lg, lg, lg,
+                                vp, vp, vp, lg, dbl, dbl, pint]
+    dll.fv_run_rows.restype = lg
     return dll
 
 
@@ -74,7 +72,7 @@ def library_path(cache_dir: Path | None = None) -> Path:
 
 
 def kernel(cache_dir: Path | None = None):
-    """The loaded C kernel, or None when the Python loops are to be used (see module docstring).
+    """The loaded C kernel, or None when the Python loop is to be used (see module docstring).
     Built on first use; a library in the cache that does not load is rebuilt."""
     m = mode()
     if m == "python":
@@ -103,7 +101,7 @@ def kernel(cache_dir: Path | None = None):
 
 
 def reason_unavailable() -> str | None:
-    """Why the Python loops are used (None if the C kernel is loaded or was not tried)."""
+    """Why the Python loop is used (None if the C kernel is loaded or was not tried)."""
     return _cache.get("failed")  # type: ignore[return-value]
 
 
