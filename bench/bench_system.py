@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import shutil
 import sys
 import tempfile
 import time
@@ -36,6 +35,7 @@ import numpy as np  # noqa: E402
 from fingervib import cosim, master_kernel, pipeline, system_model as sm  # noqa: E402
 from fingervib.cache import StageCache, default_cache_dir  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
+from fmu_src.native_fmu import c_compiler  # noqa: E402
 from fmu_src.romdata import load_rom_stack  # noqa: E402
 
 REPEATS = 5
@@ -117,7 +117,7 @@ def main(argv=None) -> int:
             stack_path = sm.rom_stack_file({args.grip: rom}, Path(tmp) / "stack.npz")
             grips, states = [args.grip], {args.grip: str(rom.n_states)}
         fmus = [sm.fmu_stage(stack_path, tmp)]
-        if shutil.which("gcc") or shutil.which("cc"):
+        if c_compiler():
             fmus.append(sm.native_fmu_stage(stack_path, tmp))
         else:
             print("no C compiler: FingerFE_native.fmu not measured")

@@ -18,7 +18,6 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -41,7 +40,8 @@ def mode() -> str:
 
 
 def _compile(lib: Path) -> None:
-    cc = shutil.which("gcc") or shutil.which("cc")
+    from fmu_src.native_fmu import c_compiler
+    cc = c_compiler()
     if cc is None:
         raise KernelError("no C compiler (gcc or cc) found")
     lib.parent.mkdir(parents=True, exist_ok=True)

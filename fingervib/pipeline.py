@@ -777,10 +777,9 @@ def native_fmu_in_out(stack: Path, out: Path, python_fmu: Path, grips) -> dict:
     ``stack``) and check it against the pythonfmu FMU at every grip level and midway between
     the first two. Returns the summary entry; without a C compiler the entry says so and
     nothing is built (the pythonfmu FMU is the one the run needs)."""
-    import shutil
-
     from fingervib import system_model as sm
     from fingervib.cache import atomic_write_text
+    from fmu_src.native_fmu import c_compiler
 
     fmu, stamp = Path(out) / "FingerFE_native.fmu", Path(out) / "FingerFE_native.fmu.check.json"
     if fmu.exists() and stamp.exists():
@@ -790,7 +789,7 @@ def native_fmu_in_out(stack: Path, out: Path, python_fmu: Path, grips) -> dict:
             entry = {}
         if entry.get("stack") == stack.name:
             return entry
-    if shutil.which("gcc") is None and shutil.which("cc") is None:
+    if c_compiler() is None:
         log("native FMU skipped: no C compiler (gcc) on this machine")
         return {"built": False, "reason": "no C compiler (gcc) found"}
     import build_fmu

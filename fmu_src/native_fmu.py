@@ -244,9 +244,14 @@ def platform_folder() -> str:
     return platform
 
 
+def c_compiler() -> str | None:
+    """Path of the C compiler the native builds use (gcc, else cc), or None."""
+    return shutil.which("gcc") or shutil.which("cc")
+
+
 def compile_library(out_dir: Path, cc: str | None = None) -> Path:
     """Compile the C source into ``out_dir/<identifier>.<so|dylib|dll>`` and return the path."""
-    cc = cc or shutil.which("gcc") or shutil.which("cc")
+    cc = cc or c_compiler()
     if cc is None:
         raise NativeBuildError("no C compiler (gcc or cc) found: install gcc to build the native FMU, "
                                "or use the pythonfmu FMU (build_fmu.py without --native)")

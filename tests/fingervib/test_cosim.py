@@ -191,8 +191,9 @@ def test_corrupt_kernel_library_in_the_cache_is_rebuilt(tmp_path, monkeypatch):
 
 
 def test_without_a_compiler_auto_falls_back_and_native_says_why(tmp_path, monkeypatch):
+    import shutil
     from fingervib import master_kernel
-    monkeypatch.setattr(master_kernel.shutil, "which", lambda name: None)
+    monkeypatch.setattr(shutil, "which", lambda name: None)
     monkeypatch.setattr(master_kernel, "_cache", {})
     monkeypatch.setenv("FINGERVIB_MASTER", "auto")
     assert master_kernel.kernel(tmp_path) is None
