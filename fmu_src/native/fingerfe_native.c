@@ -523,7 +523,8 @@ static int discretise(Instance *c, Model *m, Disc *d, double h) {
     return 1;
 }
 
-static Disc *get_disc(Instance *c, Model *m, double h, int *ok) {
+/* the discretisation for step size h (cached), or NULL if it overflows */
+static Disc *get_disc(Instance *c, Model *m, double h) {
     int i;
     if (c->last_disc >= 0) {
         Disc *d = &m->disc[c->last_disc];
@@ -535,7 +536,7 @@ static Disc *get_disc(Instance *c, Model *m, double h, int *ok) {
     }
     i = m->next;
     m->next = (m->next + 1) % CACHE_SIZE;
-    if (!discretise(c, m, &m->disc[i], h)) { *ok = 0; c->last_disc = -1; return NULL; }
+    if (!discretise(c, m, &m->disc[i], h)) { c->last_disc = -1; return NULL; }
     c->last_disc = i;
     return &m->disc[i];
 }
@@ -918,7 +919,7 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real t, fmi2Real h, fmi2Boolean no
     RomData *R = c->rom;
     Model *m = c->model;
     Disc *dsc;
-    int i, j, ok = 1, r = R->r;
+    int i, j, r = R->r;
     double sum = 0.0, *w = c->w, *x = c->x, *xn = c->xn;
     (void)noSetFMUStatePriorToCurrentPoint;
     if (c->phase != PH_STEP || !m) {
@@ -940,7 +941,7 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real t, fmi2Real h, fmi2Boolean no
                "input [%s]", t, buf);
         return fmi2Discard;
     }
-    dsc = get_disc(c, m, h, &ok);
+    dsc = get_disc(c, m, h);
     if (!dsc) {
         logmsg(c, fmi2Error, "logStatusError", "step at t = %.17g s rejected, state unchanged: step size "
                "%.17g s is too large: the discretisation overflows", t, h);
