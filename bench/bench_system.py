@@ -32,8 +32,8 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from fingervib import cosim, master_kernel, pipeline, system_model as sm  # noqa: E402
-from fingervib.cache import StageCache, default_cache_dir  # noqa: E402
+from fingervib import cosim, master_kernel, system_model as sm  # noqa: E402
+from fingervib.cache import default_cache_dir  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
 from fmu_src.native_fmu import c_compiler  # noqa: E402
 from fmu_src.romdata import load_rom_stack  # noqa: E402
@@ -93,11 +93,8 @@ def main(argv=None) -> int:
           + (f" ({master_kernel.reason_unavailable()})" if master_kernel.reason_unavailable() else ""))
     cfg = load_config()
     cache_dir = args.cache_dir or default_cache_dir()
-    mesh = pipeline.mesh_stage(cfg, args.preset, cache_dir)
-    factory = lambda: pipeline.linear_model_stage(cfg, mesh, args.preset)  # noqa: E731
     t0 = time.perf_counter()
-    rom = sm.rom_stage(cfg, args.preset, args.grip, StageCache(cache_dir), factory,
-                       recipe=mesh.content_hash())
+    rom, factory = sm.linear_rom_stage(cfg, args.preset, args.grip, cache_dir)
     print(f"ROM ({args.preset}, {args.grip:g} N, linear FE): {rom.n_states} states, {rom.n_solves} "
           f"direct solves, errors {rom.error_pct} (% of peak), obtained in "
           f"{time.perf_counter() - t0:.1f} s (built in {rom.meta.get('rom_seconds')} s when not cached)")

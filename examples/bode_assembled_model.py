@@ -5,7 +5,7 @@ Usage::
     PYTHONPATH=. python examples/bode_assembled_model.py [--preset coarse] [--grip 30]
         [--cache-dir DIR] [--out bode_assembled_model.png]
 
-This is the way to analyse the assembled system: ``fingervib.system_model.rom_stage`` gives
+This is the way to analyse the assembled system: ``fingervib.system_model.linear_rom_stage`` gives
 the finger's ROM at a grip level (cached; built from the FE model on the first run),
 ``assembled_statespace`` interconnects it by signal name with ``lumped.palm_arm_block`` and
 the handle kinematics (``control.interconnect``), and ``control.bode_plot`` draws handle
@@ -22,8 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
-from fingervib import pipeline, system_model as sm  # noqa: E402
-from fingervib.cache import StageCache, default_cache_dir  # noqa: E402
+from fingervib import system_model as sm  # noqa: E402
+from fingervib.cache import default_cache_dir  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
 
 
@@ -36,10 +36,7 @@ def main(argv=None) -> float:
     args = ap.parse_args(argv)
     cfg = load_config()
     cache_dir = args.cache_dir or default_cache_dir()
-    mesh = pipeline.mesh_stage(cfg, args.preset, cache_dir)
-    rom = sm.rom_stage(cfg, args.preset, args.grip, StageCache(cache_dir),
-                       lambda: pipeline.linear_model_stage(cfg, mesh, args.preset),
-                       recipe=mesh.content_hash())
+    rom, _ = sm.linear_rom_stage(cfg, args.preset, args.grip, cache_dir)
     sys_ = sm.assembled_statespace(rom, cfg)
     sm.bode_png(sys_, args.out, title=f"FE finger ROM ({args.preset}, {args.grip:g} N) + palm/arm")
     T = sm.transmissibility_channels(sys_, [100.0])[0]

@@ -5,7 +5,7 @@ Usage::
     PYTHONPATH=. python examples/cosim_native_fmu.py [--preset coarse] [--grip 30]
         [--cache-dir DIR] [--out DIR]
 
-``fingervib.system_model.rom_stage`` gives the finger's ROM at one grip level (cached; built
+``fingervib.system_model.linear_rom_stage`` gives the finger's ROM at one grip level (cached; built
 from the FE model on the first run), ``build_fmu.build_fmu(..., native=True)`` compiles it into
 ``FingerFE_native.fmu`` (gcc; no Python is needed to run that FMU), and ``fingervib.cosim``
 drives it with fmpy: a stepped sine of the handle along y at 100 Hz with the palm/arm block
@@ -25,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 import build_fmu  # noqa: E402
 from fingervib import cosim, pipeline, system_model as sm  # noqa: E402
-from fingervib.cache import StageCache, default_cache_dir  # noqa: E402
+from fingervib.cache import default_cache_dir  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
 
 
@@ -38,10 +38,7 @@ def main(argv=None) -> float:
     args = ap.parse_args(argv)
     cfg = load_config()
     cache_dir = args.cache_dir or default_cache_dir()
-    mesh = pipeline.mesh_stage(cfg, args.preset, cache_dir)
-    rom = sm.rom_stage(cfg, args.preset, args.grip, StageCache(cache_dir),
-                       lambda: pipeline.linear_model_stage(cfg, mesh, args.preset),
-                       recipe=mesh.content_hash())
+    rom, _ = sm.linear_rom_stage(cfg, args.preset, args.grip, cache_dir)
     args.out.mkdir(parents=True, exist_ok=True)
     stack = sm.rom_stack_file({args.grip: rom}, args.out / "stack.npz")
     fmu_path = build_fmu.build_fmu(stack, args.out, native=True)

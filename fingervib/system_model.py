@@ -421,6 +421,19 @@ def fmu_stage(rom_stack_path, out_dir) -> Path:
     return Path(path)
 
 
+def linear_rom_stage(config, preset: str, grip_N: float, cache_dir):
+    """(ROM, model factory) of the linear FE finger (no preload) of ``preset``: its mesh and
+    :func:`rom_stage` at ``grip_N`` from the cache in ``cache_dir`` (built on first use; the
+    mesh hash is the recipe). What the examples and ``bench/bench_system.py`` start from."""
+    from fingervib import pipeline
+    mesh = pipeline.mesh_stage(config, preset, cache_dir)
+
+    def factory():
+        return pipeline.linear_model_stage(config, mesh, preset)
+    rom = rom_stage(config, preset, grip_N, StageCache(cache_dir), factory, recipe=mesh.content_hash())
+    return rom, factory
+
+
 def native_fmu_stage(rom_stack_path, out_dir) -> Path:
     """Build ``FingerFE_native.fmu`` (plain C) from the stack into ``out_dir`` and validate it
     like :func:`fmu_stage`. Raises ``build_fmu.BuildError`` without a C compiler."""
