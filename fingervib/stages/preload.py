@@ -20,7 +20,8 @@ from fingervib.config import Config
 from fingervib.labels import grip_label
 from fingervib.progress import log
 from fingervib.stages.mesh import fe_params
-from fingervib.stages.shipped import read_preload_source, serve_shipped_preload, shipped_preload_path
+from fingervib.stages.shipped import (read_preload_source, serve_shipped_preload,
+                                      shipped_preload_path, source_path)
 
 
 PRESSURE_ORDER = {"constant": 0, "linear": 1}   # grip.soft_tissue_pressure → PreloadParams
@@ -103,7 +104,9 @@ def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: Stage
     """
     path = preload_path(config, mesh, preset, grip_N, cache)
     if path.exists():
-        return load_preload(path)
+        state = checked_cached_preload(config, mesh, grip_N, path)
+        if state is not None:
+            return state
     # one ramp per level across processes (study points on several workers share the cache):
     # a waiter finds the holder's state when it gets the lock
     with key_lock(cache.root, f"preload-{path.stem}"):
@@ -113,8 +116,10 @@ def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: Stage
 def _preload_stage(config, mesh, preset, grip_N, cache, also, path):
     from fe_core.preload import GripNotReachedError, preload_to_grips
 
-    if path.exists():
-        return load_preload(path)
+    if path.exists():    # another process computed it while we waited for the lock
+        state = checked_cached_preload(config, mesh, grip_N, path)
+        if state is not None:
+            return state
     raise_if_unreachable(path, grip_N)
     setup = None
     if config.grip.shipped_states:       # shipped states of the missing levels first
@@ -125,7 +130,8 @@ def _preload_stage(config, mesh, preset, grip_N, cache, also, path):
         if shipped:
             setup = preload_setup(config, mesh)
             for g, p in shipped.items():
-                serve_shipped_preload(preset, p, g, setup)
+                if serve_shipped_preload(preset, p, g, setup) is not None:
+                    _checked_this_process.add(_file_identity(p))
         if path.exists():
             return load_preload(path)
     levels = sorted({float(grip_N)} | {float(g) for g in also
@@ -141,6 +147,7 @@ def _preload_stage(config, mesh, preset, grip_N, cache, also, path):
         p = preload_path(config, mesh, preset, g, cache)
         p.parent.mkdir(parents=True, exist_ok=True)
         state.save(p)
+        record_computed_check(p, setup, state)
         stored[float(g)] = state
         log(f"preload {grip_label(g)} N: grip {state.grip_force_N:.3f} N, max pressure "
             + "/".join(f"{x / 1e3:.1f}" for x in state.max_contact_pressure_Pa)
@@ -165,6 +172,94 @@ def _preload_stage(config, mesh, preset, grip_N, cache, also, path):
             return stored[float(grip_N)]
         raise
     return states[levels.index(float(grip_N))]
+
+
+#: cache entries whose equilibrium this process has checked: (path, mtime_ns, size)
+_checked_this_process: set = set()
+
+
+def _file_identity(path: Path) -> tuple:
+    st = Path(path).stat()
+    return (str(path), st.st_mtime_ns, st.st_size)
+
+
+def refused_path(preload_path: Path) -> Path:
+    """Where a cached state that is no longer an equilibrium of the installed code is kept
+    (not deleted: it is what the previous code computed, for comparison)."""
+    return preload_path.with_suffix(".refused.npz")
+
+
+def checked_cached_preload(config: Config, mesh, grip_N: float, path: Path):
+    """The cached state at ``path`` if it is an equilibrium of the *installed* code, else None.
+
+    Checked once per process and cache file (``fe_core.preload.equilibrium_check``: one
+    residual evaluation, the residual within Newton's acceptance or the residual the state had
+    when it was computed, and the grip within the root search's tolerance); the check is
+    recorded in the entry's ``*.source.json`` (``preload_source`` in summary.json). A state
+    failing it (the code, e.g. a material law, changed under the same cache key) is moved
+    aside to ``*.refused.npz`` with a one-line reason, and None is returned: the caller then
+    serves the shipped state (checked the same way) or ramps."""
+    ident = _file_identity(path)
+    state = load_preload(path)
+    if ident in _checked_this_process:
+        return state
+    from fe_core.preload import PreloadParams, equilibrium_check
+    try:
+        chk = equilibrium_check(preload_setup(config, mesh), state)
+    except ValueError as exc:    # another mesh, contact model or number of unknowns
+        return _refuse(path, grip_N, str(exc))
+    source = read_preload_source(path)
+    accepted = max(chk["tolerance_N"], source.get("computed_residual_N", 0.0) * RESIDUAL_SLACK)
+    rtol = PreloadParams().grip_rtol
+    grip_ok = abs(chk["grip_force_N"] / float(grip_N) - 1.0) <= rtol
+    if not (chk["residual_N"] <= accepted and grip_ok):
+        return _refuse(path, grip_N, f"not an equilibrium of the installed code (residual "
+                       f"{chk['residual_N']:.3g} N, accepted ≤ {accepted:.3g} N; grip "
+                       f"{chk['grip_force_N']:.4f} N, target within {rtol:.1%})")
+    source["check"] = {"at": _utc_now(), "residual_N": chk["residual_N"],
+                       "accepted_N": accepted, "grip_force_N": chk["grip_force_N"],
+                       "code": preload_inputs(config)["code"]}
+    atomic_write_text(source_path(path), json.dumps(source, indent=1))
+    _checked_this_process.add(ident)
+    return state
+
+
+def _refuse(path: Path, grip_N: float, reason: str):
+    dst = refused_path(path)
+    path.replace(dst)
+    source_path(path).unlink(missing_ok=True)
+    log(f"preload {grip_label(grip_N)} N: the cached state is {reason}; kept as {dst.name}, "
+        "not used")
+    return None
+
+
+def forget_checks() -> None:
+    """Forget which cache entries this process has checked (what a new process starts with)."""
+    _checked_this_process.clear()
+
+
+#: a computed state may be re-accepted at up to this multiple of the residual it was saved
+#: with (Newton's energy test can accept a step above ``tolerance_N``, equilibrium_check's
+#: docstring); a changed law moves the residual by orders of magnitude more
+RESIDUAL_SLACK = 1.5
+
+
+def record_computed_check(path: Path, setup, state) -> None:
+    """Record a just-computed state's own residual beside its cache entry (the reference
+    :func:`checked_cached_preload` compares later uses with)."""
+    from fe_core.preload import equilibrium_check
+    chk = equilibrium_check(setup, state)
+    record = {"source": "computed", "computed_residual_N": chk["residual_N"],
+              "check": {"at": _utc_now(), "residual_N": chk["residual_N"],
+                        "accepted_N": max(chk["tolerance_N"], chk["residual_N"]),
+                        "grip_force_N": chk["grip_force_N"]}}
+    atomic_write_text(source_path(path), json.dumps(record, indent=1))
+    _checked_this_process.add(_file_identity(path))
+
+
+def _utc_now() -> str:
+    import datetime
+    return datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
 
 
 def unreachable_path(preload_path: Path) -> Path:

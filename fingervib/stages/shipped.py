@@ -70,9 +70,15 @@ def serve_shipped_preload(preset: str, path: Path, grip_N: float, setup):
             f"{rtol:.1%}); computing it")
         return None
     atomic_write_bytes(path, src.read_bytes())   # never a half-written cache entry
+    import datetime
+    from fe_core.preload import PRELOAD_CODE_VERSION
+    now = datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds")
     source = {"source": "shipped", "file": src.name, "residual_N": chk["residual_N"],
               "tolerance_N": chk["tolerance_N"], "grip_force_N": chk["grip_force_N"],
-              "ramp_wall_time_s": float(state.wall_time_s)}
+              "ramp_wall_time_s": float(state.wall_time_s),
+              "check": {"at": now, "residual_N": chk["residual_N"],
+                        "accepted_N": chk["tolerance_N"], "grip_force_N": chk["grip_force_N"],
+                        "code": PRELOAD_CODE_VERSION}}
     atomic_write_text(source_path(path), json.dumps(source, indent=1))
     log(f"preload {grip_label(grip_N)} N: the shipped state, an equilibrium of the current code "
         f"(residual {chk['residual_N']:.2g} N ≤ {chk['tolerance_N']:.2g} N, grip "

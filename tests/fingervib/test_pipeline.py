@@ -183,6 +183,49 @@ def test_shipped_state_is_served_after_its_equilibrium_check(shipped_15N):
     assert source["residual_N"] <= source["tolerance_N"]
 
 
+def test_cached_state_is_rechecked_on_every_use(shipped_15N):
+    """A later run (here: a fresh process's memory of checks, ``forget_checks``) re-checks the
+    cached copy with one residual and records when and with what residual."""
+    from fingervib.stages import preload as st_preload
+    cfg, mesh, cache, path, src, _ = shipped_15N
+    st_preload.preload_stage(cfg, mesh, "coarse", 15.0, cache)
+    first = st_preload.preload_source(cfg, mesh, "coarse", 15.0, cache)["check"]
+    st_preload.forget_checks()
+    time.sleep(1.1)                                        # the check's time stamp is in s
+    state = st_preload.preload_stage(cfg, mesh, "coarse", 15.0, cache)
+    check = st_preload.preload_source(cfg, mesh, "coarse", 15.0, cache)["check"]
+    assert check["at"] > first["at"]                       # checked again, not copied
+    assert check["residual_N"] <= check["accepted_N"]
+    # the same state, the same residual (to round-off of the assembly: 1e-9 relative)
+    assert check["residual_N"] == pytest.approx(first["residual_N"], rel=1e-9, abs=1e-12)
+    assert abs(state.grip_force_N / 15.0 - 1.0) <= 0.005
+
+
+def test_cached_state_is_refused_after_the_material_law_changes(shipped_15N, monkeypatch,
+                                                                 capsys):
+    """A code change under the same cache key (here: the soft tissue's long-term C10 2 %
+    stiffer, as an edited material law would give) makes the cached shipped copy a non-
+    equilibrium: it is refused and kept aside, the shipped file fails the same check, and the
+    ramp is started."""
+    import dataclasses
+
+    import fe_core.preload.problem as problem
+    from fingervib.stages import preload as st_preload
+    cfg, mesh, cache, path, src, RampStarted = shipped_15N
+    st_preload.preload_stage(cfg, mesh, "coarse", 15.0, cache)     # served, checked, cached
+    assert path.exists()
+    st_preload.forget_checks()                                     # the next run
+    law = problem.long_term_material
+    monkeypatch.setattr(problem, "long_term_material",
+                        lambda m: dataclasses.replace(law(m), C10_Pa=1.02 * law(m).C10_Pa))
+    with pytest.raises(RampStarted):
+        st_preload.preload_stage(cfg, mesh, "coarse", 15.0, cache)
+    err = capsys.readouterr().err
+    assert "the cached state is not an equilibrium of the installed code" in err
+    assert "shipped state" in err and "not an equilibrium of the current code" in err
+    assert not path.exists() and st_preload.refused_path(path).exists()
+
+
 def test_shipped_state_failing_the_check_is_not_served(shipped_15N, capsys):
     """A shipped file that is not an equilibrium of the current code (here: its unknowns
     perturbed by 1 %) is reported with its residual and the ramp runs instead."""
