@@ -93,6 +93,10 @@ class GripConfig:
     # preset, grip and mesh is shipped and is an equilibrium of the current code (it is
     # re-checked); false: always run the flexion ramp
     shipped_states: bool = True
+    # a level not cached or shipped for this config: continue from the nearest stored state of
+    # the same grip, preset and mesh in the changed parameters (fingervib.stages.continuation)
+    # instead of ramping from rest; false: ramp
+    continuation: bool = False
 
 
 @dataclass(frozen=True)

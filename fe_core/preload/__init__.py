@@ -28,10 +28,11 @@ from .post import (contact_node_positions, element_jacobian_range,
 from .problem import (FlexionControl, GripProblem, PreloadSetup, SkinP2, build_preload,
                       covering_penalty, covering_stiffness_ratio, long_term_material,
                       p2_node_segment, skin_p2, static_law, tissue_foundation_stiffness)
+from .continuation import continue_preload
 from .ramp import preload_to_grip, preload_to_grips, solve_flexion
 from .state import PreloadState, equilibrium_check, stiffness_modes, zero_state
 
-__all__ = ["PreloadParams", "PreloadSetup", "PreloadState", "GripPreloadError",
+__all__ = ["continue_preload", "PreloadParams", "PreloadSetup", "PreloadState", "GripPreloadError",
            "GripNotReachedError", "build_preload", "solve_flexion", "preload_to_grip",
            "preload_to_grips", "FlexionControl", "equilibrium_check",
            "element_min_principal_log_strain", "element_jacobian_range",

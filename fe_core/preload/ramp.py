@@ -90,9 +90,12 @@ class _Runner:
         ctl.psi_path = (start.psi, float(psi_to))
         prob.set_history(start.history)
         span = abs(psi_to - start.psi)
-        opts = replace(p.newton, initial_step=min(1.0, p.flexion_step_rad / span),
-                       max_step=min(1.0, p.max_flexion_step_rad / span),
-                       min_step=min(p.newton.min_step, 1e-5 / span))
+        if span > 0:
+            opts = replace(p.newton, initial_step=min(1.0, p.flexion_step_rad / span),
+                           max_step=min(1.0, p.max_flexion_step_rad / span),
+                           min_step=min(p.newton.min_step, 1e-5 / span))
+        else:   # ψ held (continuation in the parameters): one step, the whole path
+            opts = replace(p.newton, initial_step=1.0, max_step=1.0, min_step=1.0)
         last = [start]
 
         def on_step(cs: ConvergedState):

@@ -19,6 +19,7 @@ from fingervib.errors import CacheCorruptError
 from fingervib.config import Config
 from fingervib.labels import grip_label
 from fingervib.progress import log
+from fingervib.stages.continuation import record_inputs
 from fingervib.stages.mesh import fe_params
 from fingervib.stages.shipped import (read_preload_source, serve_shipped_preload,
                                       shipped_preload_path, source_path)
@@ -131,9 +132,24 @@ def _preload_stage(config, mesh, preset, grip_N, cache, also, path):
             setup = preload_setup(config, mesh)
             for g, p in shipped.items():
                 if serve_shipped_preload(preset, p, g, setup) is not None:
+                    atomic_write_text(source_path(p), json.dumps(record_inputs(
+                        read_preload_source(p), config, preset, g, mesh), indent=1))
                     _checked_this_process.add(_file_identity(p))
         if path.exists():
             return load_preload(path)
+    if config.grip.continuation:   # from the nearest stored state of other parameters
+        from fingervib.stages.continuation import continued_state
+        found = continued_state(config, mesh, preset, grip_N, cache)
+        if found is not None:
+            state, source = found
+            path.parent.mkdir(parents=True, exist_ok=True)
+            state.save(path)
+            record_computed_check(path, setup or preload_setup(config, mesh), state,
+                                  record_inputs(source, config, preset, grip_N, mesh))
+            log(f"preload {grip_label(grip_N)} N: continued, grip {state.grip_force_N:.3f} N, "
+                f"max compressive log strain {state.max_compressive_log_strain:.3f}, "
+                f"{state.newton_iterations} Newton iterations, {state.wall_time_s:.0f} s")
+            return state
     levels = sorted({float(grip_N)} | {float(g) for g in also
                                        if not preload_path(config, mesh, preset, g,
                                                             cache).exists()
@@ -147,7 +163,7 @@ def _preload_stage(config, mesh, preset, grip_N, cache, also, path):
         p = preload_path(config, mesh, preset, g, cache)
         p.parent.mkdir(parents=True, exist_ok=True)
         state.save(p)
-        record_computed_check(p, setup, state)
+        record_computed_check(p, setup, state, record_inputs({}, config, preset, g, mesh))
         stored[float(g)] = state
         log(f"preload {grip_label(g)} N: grip {state.grip_force_N:.3f} N, max pressure "
             + "/".join(f"{x / 1e3:.1f}" for x in state.max_contact_pressure_Pa)
@@ -244,12 +260,13 @@ def forget_checks() -> None:
 RESIDUAL_SLACK = 1.5
 
 
-def record_computed_check(path: Path, setup, state) -> None:
+def record_computed_check(path: Path, setup, state, extra: dict | None = None) -> None:
     """Record a just-computed state's own residual beside its cache entry (the reference
-    :func:`checked_cached_preload` compares later uses with)."""
+    :func:`checked_cached_preload` compares later uses with), with ``extra`` (what it was
+    computed from: ``stages.continuation.record_inputs``)."""
     from fe_core.preload import equilibrium_check
     chk = equilibrium_check(setup, state)
-    record = {"source": "computed", "computed_residual_N": chk["residual_N"],
+    record = {"source": "computed", **(extra or {}), "computed_residual_N": chk["residual_N"],
               "check": {"at": _utc_now(), "residual_N": chk["residual_N"],
                         "accepted_N": max(chk["tolerance_N"], chk["residual_N"]),
                         "grip_force_N": chk["grip_force_N"]}}
