@@ -50,8 +50,9 @@ def test_bad_config_file_is_one_clear_line(tmp_path, capsys):
     assert len(err) == 1 and "palm_arm.mass_kg" in err[0]
 
 
-def test_console_script_entry_point_runs():
-    r = subprocess.run([sys.executable, "-m", "fingervib.cli", "--help"], capture_output=True,
+@pytest.mark.parametrize("module", ["fingervib.cli", "fingervib"])
+def test_console_script_entry_point_runs(module):
+    r = subprocess.run([sys.executable, "-m", module, "--help"], capture_output=True,
                        text=True, timeout=60)
     assert r.returncode == 0 and "fingervib" in r.stdout
 

@@ -1,6 +1,7 @@
 """Real signals to a real ``fingervib sweep`` subprocess on the coarse preset (issue 24, items
 1–2): Ctrl-C / SIGTERM stop a running sweep within 5 s with exit 130 / 143 and one line, and a
-SIGKILL of the main process leaves no worker behind (checked by PID in /proc).
+SIGKILL of the main process leaves no worker behind (checked by PID in /proc); a signal
+while the console script is still importing the CLI is one line and 130 / 143 too.
 
 The sweep's cache key includes its frequency grid, so an odd ``--n-freq`` that no other test
 uses keeps these runs from ever finding a finished sweep in the cache. The mesh and the 30 N
@@ -175,3 +176,48 @@ def test_signal_stops_a_reduced_basis_sweep_within_5_s(tmp_path, sig, status, wo
     assert dt <= 5.0
     assert word in err.strip().splitlines()[-1] and "Traceback" not in err, err[-3000:]
     assert not (tmp_path / "out" / "summary.json").exists()
+
+
+#: the console script pip generates for ``[project.scripts]`` (``module:function``), with an
+#: import hook first that sends the process a real signal when ``TRIP`` is first imported
+_EARLY = '''
+import os, signal, sys
+TRIP, SIG = sys.argv.pop(1), getattr(signal, sys.argv.pop(1))
+
+class Trip:
+    def find_spec(self, name, path=None, target=None):
+        if name == TRIP:
+            sys.meta_path.remove(self)
+            os.kill(os.getpid(), SIG)
+        return None
+
+sys.meta_path.insert(0, Trip())
+from {module} import {func}
+sys.exit({func}())
+'''
+
+
+def _console_script() -> str:
+    import tomllib
+    entry = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["scripts"]["fingervib"]
+    module, func = entry.split(":")
+    return _EARLY.format(module=module, func=func)
+
+
+@pytest.mark.parametrize("trip, sig, status, word", [
+    ("numpy", "SIGINT", 130, "interrupted"),             # the CLI's heavy imports
+    ("fingervib.config", "SIGINT", 130, "interrupted"),
+    ("argparse", "SIGTERM", 143, "terminated"),          # the first thing the CLI imports
+])
+def test_a_signal_during_the_clis_own_imports_is_one_line(trip, sig, status, word):
+    """A signal while the console script is still importing the CLI (before ``cli.main()``
+    has set anything up): one line and 130 / 143, no traceback. ``sweep --help`` would exit
+    0 if the signal never came."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT), "OPENBLAS_NUM_THREADS": "1"}
+    r = subprocess.run([sys.executable, "-c", _console_script(), trip, sig, "sweep", "--help"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=120,
+                       preexec_fn=_default_sigint)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == status, r.stderr[-3000:]
+    assert len(err) == 1 and err[0].startswith("fingervib sweep:") and word in err[0], err
+    assert "usage:" not in r.stdout  # stopped before the help was printed
