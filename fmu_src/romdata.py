@@ -64,7 +64,9 @@ This module imports only numpy and the standard library because it is bundled in
 from __future__ import annotations
 
 import json
+import os
 import re
+import secrets
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -288,9 +290,7 @@ def save_rom_stack(
         extra["integrated_inputs"] = np.array(stack.integrated_inputs, dtype=str).reshape(-1, 3)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(
-        tmp,
+    arrays = dict(
         format=np.array(FORMAT),
         format_version=np.array(FORMAT_VERSION_INTEGRATED if stack.integrated_inputs else FORMAT_VERSION),
         A=Ap, B=Bp, C=Cp, D=Dp, **extra,
@@ -302,7 +302,19 @@ def save_rom_stack(
         output_units=np.array(stack.output_units, dtype=str),
         provenance_json=np.array(prov_json),
     )
-    tmp.replace(path)
+    # a hidden name of this write only (two writers of one stack never share it), the umask's
+    # mode like every file the project writes (fe_core.atomic's rule; this package is bundled
+    # into the FMU and imports no other), removed if the write fails, moved into place whole
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        with open(tmp, "xb") as fh:
+            np.savez(fh, **arrays)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
     return path
 
 

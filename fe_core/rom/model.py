@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import json
-import os
 import zipfile
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -122,8 +121,9 @@ class ReducedModel:
 
     # -- persistence ------------------------------------------------------------------------------
     def save(self, path) -> Path:
-        """Write ``.npz`` (no pickles) atomically: a temporary file in the same folder, then
-        ``os.replace``, so readers never see a half-written ROM."""
+        """Write ``.npz`` (no pickles) atomically (``fe_core.atomic``: a temporary file in the
+        same folder, then ``os.replace``, so readers never see a half-written ROM), with the
+        umask's mode like every file the project writes."""
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         meta_json = json.dumps(dict(self.meta), sort_keys=True)  # fails early if not JSON-able
@@ -146,16 +146,8 @@ class ReducedModel:
             grip_force_N=np.array(np.nan if self.grip_force_N is None else float(self.grip_force_N)),
             metadata_json=np.array(meta_json),
         )
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, **arrays)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        from fe_core.atomic import atomic_write  # the project's one temp/mode/fsync/replace
+        atomic_write(path, lambda fh: np.savez(fh, **arrays))
         return path
 
     @classmethod

@@ -1,6 +1,7 @@
 """Outputs complete-or-absent, one run per summary.json, one file mode (issue 24, items 3, 4,
-12). The sweep tests reuse the coarse 30 N sweep of the default config from the cache
-(``$FINGERVIB_CACHE``; ~100 s once when cold, ~5 s warm)."""
+12; the mode also for the ROM files inside the cache). The sweep tests reuse the coarse 30 N
+sweep of the default config from the cache (``$FINGERVIB_CACHE``; ~100 s once when cold, ~5 s
+warm)."""
 from __future__ import annotations
 
 import json
@@ -141,3 +142,45 @@ def test_sigkill_during_the_write_phase_leaves_the_complete_set_or_no_summary(tm
         print(f"SIGKILL {delay} s into the write phase: rc {rc}, complete {complete}, "
               f"{sorted(p.name for p in out.iterdir()) if out.exists() else None}")
     assert False in seen  # at least one kill landed inside the write phase
+
+
+def _tiny_rom():
+    from fe_core.rom import ReducedModel
+    return ReducedModel(A=-np.eye(2), B=np.ones((2, 1)), C=np.ones((1, 2)), D=np.zeros((1, 1)),
+                        input_names=("u",), output_names=("y",),
+                        poles=np.array([-1.0 + 0j, -1.0 + 0j]), sample_freqs_hz=np.array([1.0, 2.0]))
+
+
+def _cache_writers():
+    from tests.fmu_src.synthetic_rom import write_synthetic_stack
+    return {"ReducedModel.save": lambda p: _tiny_rom().save(p),
+            "romdata.save_rom_stack": write_synthetic_stack}
+
+
+@pytest.mark.parametrize("writer", sorted(_cache_writers()))
+@pytest.mark.parametrize("umask", [0o022, 0o027, 0o077])
+def test_the_cache_internal_writers_give_the_umask_mode(tmp_path, umask, writer):
+    """The ROM files of the cache (``fe_core.rom``'s ReducedModel, ``fmu_src.romdata``'s
+    stack) follow the one mode rule, and their temporary is gone once they are written."""
+    old = os.umask(umask)
+    try:
+        p = _cache_writers()[writer](tmp_path / "rom" / "x.npz")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o666 & ~umask, oct(p.stat().st_mode)
+    assert [x.name for x in (tmp_path / "rom").iterdir()] == ["x.npz"]
+
+
+@pytest.mark.parametrize("writer", sorted(_cache_writers()))
+def test_a_cache_internal_write_failing_midway_leaves_nothing(tmp_path, monkeypatch, writer):
+    """``np.savez`` dying after part of the file: no file under the name and no temporary
+    (the stack's writer left ``x.npz.tmp.npz``, a valid-looking name, in the cache)."""
+    def broken(file, **arrays):
+        fh = file if hasattr(file, "write") else open(file, "wb")  # a handle, or a path
+        fh.write(b"PK\x03\x04 half a zip")
+        fh.flush()
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(np, "savez", broken)
+    with pytest.raises(OSError, match="No space"):
+        _cache_writers()[writer](tmp_path / "rom" / "x.npz")
+    assert list((tmp_path / "rom").iterdir()) == []
