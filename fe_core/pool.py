@@ -22,6 +22,7 @@ import os
 import signal
 import sys
 import threading
+from pathlib import Path
 from typing import Any, Callable
 
 _PR_SET_PDEATHSIG = 1
@@ -110,19 +111,45 @@ class _Pool:
 
 
 @contextlib.contextmanager
+def _unnamed_file():
+    """``(fd, path)``: a temporary file for the workers to read the initializer's arguments
+    from, which no kill of this process can leave behind. On Linux it has no name at all
+    (``O_TMPFILE``, or ``mkstemp`` unlinked before anything is written) and the workers open
+    it as ``/proc/<this pid>/fd/<fd>`` while this process lives; elsewhere it is a named
+    file in the temp directory, removed when the pool ends (a SIGKILL leaves that one)."""
+    import tempfile
+    proc_fd = Path(f"/proc/{os.getpid()}/fd")
+    fd = path = None
+    if proc_fd.is_dir():
+        with contextlib.suppress(OSError, AttributeError):  # O_TMPFILE: Linux ≥ 3.11
+            fd = os.open(tempfile.gettempdir(), os.O_TMPFILE | os.O_RDWR, 0o600)
+    if fd is None:
+        fd, path = tempfile.mkstemp(prefix="fingervib-pool-", suffix=".pkl")
+        if proc_fd.is_dir():
+            os.unlink(path)
+            path = None
+    try:
+        yield fd, path or str(proc_fd / str(fd))
+    finally:
+        os.close(fd)
+        if path is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(path)
+
+
+@contextlib.contextmanager
 def worker_pool(workers: int, initializer: Callable | None = None, initargs: tuple = ()):
     """A spawn ``ProcessPoolExecutor`` of ``workers`` processes (see the module docstring)."""
     import multiprocessing as mp
     import pickle
-    import tempfile
     from concurrent.futures import ProcessPoolExecutor
     # The initializer's arguments (the model, ~100 MB) go through a file, pickled once, not
     # through each worker's start-up pipe: that write happens inside submit, with the
     # interrupts held (_signals_deferred), and took seconds; now a worker starts at once and
-    # reads the file in its initializer, where terminate() reaches it.
-    fd, args_file = tempfile.mkstemp(prefix="fingervib-pool-", suffix=".pkl")
-    try:
-        with os.fdopen(fd, "wb") as fh:
+    # reads the file in its initializer, where terminate() reaches it. The file is unnamed
+    # (_unnamed_file): a parent killed by SIGKILL left the ~100 MB pickle in /tmp (issue 24).
+    with _unnamed_file() as (fd, args_file):
+        with open(fd, "wb", closefd=False) as fh:
             pickle.dump(tuple(initargs), fh, protocol=pickle.HIGHEST_PROTOCOL)
         ex = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                                  initializer=_init,
@@ -133,9 +160,6 @@ def worker_pool(workers: int, initializer: Callable | None = None, initargs: tup
             stop_workers(ex)
             raise
         ex.shutdown(wait=True)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(args_file)
 
 
 def _call(fn, args, kwargs):

@@ -63,9 +63,9 @@ def _default_sigint():
 class Run:
     """``python -m fingervib.cli ARGS`` with stderr collected by a thread (tqdm writes \\r)."""
 
-    def __init__(self, args: list[str]):
+    def __init__(self, args: list[str], env: dict | None = None):
         env = {**os.environ, "PYTHONPATH": str(ROOT), "MPLBACKEND": "Agg",
-               "OPENBLAS_NUM_THREADS": "1"}
+               "OPENBLAS_NUM_THREADS": "1", **(env or {})}
         self.p = subprocess.Popen([sys.executable, "-m", "fingervib.cli", *args], cwd=ROOT,
                                   env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                   start_new_session=True, preexec_fn=_default_sigint)
@@ -99,14 +99,14 @@ class Run:
         return rc, time.monotonic() - t0
 
 
-def _sweep(tmp_path, n_freq: int, method: str = "direct", cache_dir=None) -> Run:
+def _sweep(tmp_path, n_freq: int, method: str = "direct", cache_dir=None, env=None) -> Run:
     """A coarse 30 N sweep; ``direct`` runs its solves on the worker pool these tests stop,
     ``reduced_basis`` (the default method) builds its basis in the main process."""
     conf = tmp_path / "method.toml"
     conf.write_text(f'[solver]\nmethod = "{method}"\n')
     return Run(["sweep", "--preset", "coarse", "--grip", "30", "--n-freq", str(n_freq),
                 "--no-vtu", "--config", str(conf), "--out", str(tmp_path / "out")]
-               + (["--cache-dir", str(cache_dir)] if cache_dir else []))
+               + (["--cache-dir", str(cache_dir)] if cache_dir else []), env=env)
 
 
 def _wait_for_workers(run: Run, n: int = 2, timeout_s: float = 120) -> set[int]:
@@ -145,8 +145,13 @@ def test_signal_stops_a_running_sweep_within_5_s(tmp_path, sig, status, word, ph
     assert not (tmp_path / "out" / "summary.json").exists()
 
 
-def test_sigkill_of_the_main_process_leaves_no_orphan_workers(tmp_path):
-    run = _sweep(tmp_path, 179)
+def test_sigkill_of_the_main_process_leaves_no_orphan_workers_and_no_temp_file(tmp_path):
+    """Also nothing in the temp directory (its own ``$TMPDIR`` here): the workers' start-up
+    file, the pickled model (~100 MB on the default preset), was left in /tmp by every
+    killed sweep."""
+    tmp = tmp_path / "tmpdir"
+    tmp.mkdir()
+    run = _sweep(tmp_path, 179, env={"TMPDIR": str(tmp)})
     run.wait_for("harmonic (", 300)
     _wait_for_workers(run, 3)  # two solve workers and multiprocessing's resource tracker
     time.sleep(2.0)
@@ -158,6 +163,7 @@ def test_sigkill_of_the_main_process_leaves_no_orphan_workers(tmp_path):
     left = {k for k in kids if alive(k)}
     print(f"SIGKILL: {len(kids)} descendants gone in {time.monotonic() - t0:.2f} s")
     assert not left, f"orphans: {left}"
+    assert sorted(p.name for p in tmp.iterdir()) == []
 
 
 @pytest.mark.parametrize("sig, status, word", [(signal.SIGINT, 130, "interrupted"),
