@@ -1,7 +1,8 @@
 """Geometry / mesh combinations that crashed gmsh or ran away are refused before meshing,
 naming the key and the limit (issue 24, item 7), and a hypothesis property test over the CLI
 flags and the geometry/mesh keys: every input is either accepted by the checks or refused in
-one line naming the key or flag, with no traceback, in bounded time."""
+one line naming the key or flag, with no traceback, in bounded time. What passes the checks
+and still fails in gmsh is one line too (MeshError, ``fingervib.stages.mesh``)."""
 from __future__ import annotations
 
 import time
@@ -34,6 +35,24 @@ def test_inconsistent_geometry_is_refused_before_gmsh(tmp_path, capsys, toml, ke
     code, err = _refused(tmp_path, capsys, toml)
     assert code == 2 and len(err) == 1 and key in err[0], err
     assert not (tmp_path / "cache").exists() and not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("verb", ["mesh", "sweep"])
+def test_a_mesh_gmsh_cannot_make_is_one_line_naming_the_value(tmp_path, capsys, verb):
+    """``h_m = 0.05`` is inside its range and passes the checks above, but on a finger of
+    ~8 mm radius gmsh's tets are too flat (worst minSICN ~0.13 < the preset's 0.2): a real
+    gmsh run (~2 s), its failure one line naming the preset and the value (MeshError, exit
+    1), no traceback, nothing in --out, no mesh in the cache."""
+    p = tmp_path / "c.toml"
+    p.write_text("[mesh.coarse]\nh_m = 0.05\n")
+    code = main([verb, "--preset", "coarse", "--config", str(p), "--out", str(tmp_path / "o"),
+                 "--cache-dir", str(tmp_path / "cache"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1, err
+    assert err[0].startswith(f"fingervib {verb}: MeshError: gmsh could not mesh") and \
+        "mesh.coarse.h_m = 0.05" in err[0] and "minSICN" in err[0], err
+    assert not (tmp_path / "o").exists()
+    assert not [f for f in (tmp_path / "cache").rglob("*") if f.is_file()]
 
 
 def test_the_shipped_presets_pass():
