@@ -86,6 +86,7 @@ def sweep(config: Config, args) -> int:
                             n_freq or config.frequency.n_points)
     with OutputSet(Path(args.out), identity) as outs:
         summary = write_sweep_outputs(outs, mesh, sweeps, config, args.preset, vtu=vtu)
+        outs.progress(summary)  # kept in summary.partial.json if the rest is interrupted
         for g, state in states.items():  # the deformed states
             write_preload_outputs(outs, mesh, state, g, config)
         if failed:
@@ -207,16 +208,22 @@ def run(config: Config, args) -> int:
     sweeps = sweeps_at_levels(config, args.preset, grips, cache, mesh)
     identity = run_identity("run", args.preset, config, grips, config.frequency.n_points)
     with OutputSet(out, identity) as outs:
-        summary = write_sweep_outputs(outs, mesh, sweeps, config, args.preset)
+        # each finished stage's summary entries go to summary.partial.json at once: a run
+        # interrupted (or failing) in a later stage leaves them beside their files
+        outs.progress(write_sweep_outputs(outs, mesh, sweeps, config, args.preset))
         roms, stack = rom_stack_stage(config, args.preset, grips, cache, mesh)
+        outs.progress({"rom": {grip_label(g): _rom_entry(r) for g, r in roms.items()}})
         fmu = fmu_in_out(stack, out)
         log(f"FMU: {fmu}")
         native = native_fmu_in_out(stack, out, fmu, grips)
+        _record_fmus(outs)
+        outs.progress({"fmu": str(fmu.name), "fmu_native": native})
         # every grip level: the preloaded levels are different models (~10 s per level)
         entries = cosim_entries(config, fmu, sweeps, np.asarray(COSIM_CHECK_FREQS_HZ), roms,
                                 cache, stack.stem)
         outs.record(plot_cosim(out / "cosim_vs_direct.png", {g: sweeps[g] for g in entries},
                                entries))
+        outs.progress({"cosim": {grip_label(g): e for g, e in entries.items()}})
         bode, stamp = out / "bode_assembled.png", out / "bode_assembled.png.stack"
         if not (bode.exists() and stamp.exists() and stamp.read_text() == stack.name):
             # control.bode_plot of the ~450-state interconnection takes ~12 s: redraw only
@@ -227,19 +234,14 @@ def run(config: Config, args) -> int:
                 title=f"ROM {grip_label(grips[0])} N + palm/arm (python-control interconnect)")
             atomic_write_text(stamp, stack.name)
         outs.record(bode, stamp)
-        _record_fmus(outs)
-        outs.finish({
-            **summary,
-            "rom": {grip_label(g): {"n_states": int(r.n_states), "n_solves": int(r.n_solves),
-                                    **rom_sampling_summary(r),
-                                    "error_pct_of_peak": {k: (None if v != v else
-                                                              round(float(v), 4))
-                                                          for k, v in r.error_pct.items()},
-                                    "converged": bool(r.converged)} for g, r in roms.items()},
-            "cosim": {grip_label(g): e for g, e in entries.items()},
-            "fmu": str(fmu.name),
-            "fmu_native": native,
-            "run_wall_s": round(time.perf_counter() - t_start, 1),
-        })
+        outs.finish({"run_wall_s": round(time.perf_counter() - t_start, 1)})  # + progress()
     log(f"done in {time.perf_counter() - t_start:.0f} s → {out}/summary.json")
     return 0
+
+
+def _rom_entry(r) -> dict:
+    """``summary.json``'s ``rom`` entry of one grip level."""
+    return {"n_states": int(r.n_states), "n_solves": int(r.n_solves), **rom_sampling_summary(r),
+            "error_pct_of_peak": {k: (None if v != v else round(float(v), 4))
+                                  for k, v in r.error_pct.items()},
+            "converged": bool(r.converged)}

@@ -15,7 +15,9 @@ its own ``solver``/``preset``. The rule now (README, Outputs):
   (verb, preset, config hash, grips, n_freq); ``summary.partial.json`` is removed;
 - a run that fails or is interrupted after the write phase started leaves
   ``summary.partial.json`` (``"complete": false``, the files written so far, the error) and no
-  ``summary.json``.
+  ``summary.json``; what the run's finished stages put into the summary is in it too
+  (:meth:`OutputSet.progress`, the same keys as in ``summary.json``): a ``run`` stopped in its
+  ROM stage keeps its sweeps' ``grip_levels``, ``solver`` and ``mesh`` beside their CSVs.
 
 So ``summary.json`` present ⇔ the listed set is complete and its hashes match.
 """
@@ -79,6 +81,7 @@ class OutputSet:
     def __init__(self, out: Path, identity: dict):
         self.out, self.identity = Path(out), identity
         self.files: dict[str, dict] = {}
+        self.summary: dict = {}  # the finished stages' part of summary.json (progress())
         self.previous: set[str] = set()
         self.finished = False
 
@@ -125,11 +128,20 @@ class OutputSet:
                 raise ValueError(f"{p} is not a file directly in {self.out}")
             self.files[p.name] = {"sha256": sha256_of(p), "bytes": p.stat().st_size}
 
+    def progress(self, summary: dict) -> None:
+        """A finished stage's part of summary.json: kept, and in summary.partial.json from now
+        on (rewritten at once, so a later kill or interrupt cannot lose it)."""
+        self.summary.update(summary)
+        self._write_partial(None)
+
     def _write_partial(self, error) -> None:
-        doc = {"complete": False, "run": self.identity, "files": self.files}
-        if error is not None:
-            doc["error"] = (f"{type(error).__name__}: {error}" if isinstance(error, BaseException)
-                            else str(error))
+        doc = {**self.summary, "complete": False, "run": self.identity,
+               "files": dict(sorted(self.files.items()))}
+        if isinstance(error, BaseException):  # a bare KeyboardInterrupt: its name alone
+            doc["error"] = f"{type(error).__name__}: {error}" if str(error) else \
+                type(error).__name__
+        elif error is not None:
+            doc["error"] = str(error)
         atomic_write_text(self.out / PARTIAL, json.dumps(doc, indent=2) + "\n")
 
     def finish(self, summary: dict) -> dict:
@@ -137,7 +149,7 @@ class OutputSet:
         (the manifest) last and remove summary.partial.json."""
         for name in sorted(self.previous - set(self.files)):
             (self.out / name).unlink(missing_ok=True)
-        doc = {**summary, "run": self.identity, "complete": True,
+        doc = {**self.summary, **summary, "run": self.identity, "complete": True,
                "files": dict(sorted(self.files.items()))}
         atomic_write_text(self.out / SUMMARY, json.dumps(doc, indent=2) + "\n")
         (self.out / PARTIAL).unlink(missing_ok=True)

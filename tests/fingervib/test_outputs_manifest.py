@@ -123,6 +123,45 @@ def test_sweep_writer_failing_midway_in_process(tmp_path, monkeypatch):
     assert list(partial["files"]) == ["transmissibility_30N.csv"]
 
 
+def test_run_interrupted_in_its_rom_stage_keeps_the_sweeps_outputs(tmp_path, monkeypatch,
+                                                                    capsys):
+    """``fingervib run`` (one grip level, the coarse 30 N sweep from the cache) with Ctrl-C in
+    its ROM stage (simulated: the stage raises KeyboardInterrupt): exit 130 with one line, no
+    summary.json, and summary.partial.json holds the sweep's summary entries (the same as a
+    complete run's) beside the CSV, VTU and figure it lists with their hashes."""
+    import hashlib
+
+    from fingervib import cli, verbs
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+    monkeypatch.setattr(verbs, "rom_stack_stage", interrupted)
+    conf = tmp_path / "one_level.toml"
+    conf.write_text("[grip]\nlevels_N = [30.0]\n")
+    out = tmp_path / "out"
+    assert cli.main(["run", "--preset", "coarse", "--config", str(conf), "--quiet",
+                     "--out", str(out)]) == 130
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("fingervib run: interrupted"), err
+    assert not (out / "summary.json").exists()
+    partial = json.loads((out / "summary.partial.json").read_text())
+    assert partial["complete"] is False and partial["error"] == "KeyboardInterrupt"
+    assert partial["run"]["verb"] == "run" and partial["preset"] == "coarse"
+    assert set(partial["files"]) == {"transmissibility_30N.csv", "modes_30N.vtu",
+                                     "transmissibility.png"}
+    for name, info in partial["files"].items():
+        assert hashlib.sha256((out / name).read_bytes()).hexdigest() == info["sha256"], name
+    assert partial["solver"]["n_freq"] == 200 and partial["mesh"]["tets"] > 0
+    level = partial["grip_levels"]["30"]
+    csv = np.loadtxt(out / "transmissibility_30N.csv", delimiter=",", skiprows=1)
+    assert csv.shape == (200, 4)
+    for j, seg in enumerate(("distal", "middle", "proximal"), 1):  # the CSV beside them
+        e = level["segments"][seg]
+        assert 20.0 < e["resonance_Hz"] < 1000.0
+        assert e["T_at_f_min"] == pytest.approx(csv[0, j], rel=1e-6)  # summary's 7 digits
+    assert "rom" not in partial and "cosim" not in partial
+
+
 def test_sigkill_during_the_write_phase_leaves_the_complete_set_or_no_summary(tmp_path):
     """Real SIGKILLs of a real sweep (served from the cache, so the write phase starts a few
     seconds in) at several moments of its write phase: summary.json is then either absent or
