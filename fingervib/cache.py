@@ -13,6 +13,7 @@ naming the file, because its ramp takes minutes.)
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
 import json
@@ -253,3 +254,45 @@ def key_lock(root: Path, name: str) -> KeyLock:
     from fingervib.progress import log
     return KeyLock(Path(root) / "locks" / f"{name}.lock",
                    on_wait=lambda p: log(f"waiting for {p.stem}: another process computes it"))
+
+
+#: where a run's temporary files go: ``<cache>/tmp/<host>-<pid>-<random>/`` (run_temp_dir)
+TMP_DIR = "tmp"
+
+
+@contextlib.contextmanager
+def run_temp_dir(root: Path):
+    """This process's temporary directory for the block, under ``<root>/tmp``, not the
+    system's: ``tempfile.tempdir`` and ``$TMPDIR`` (for the workers, gcc, fmpy and pythonfmu
+    it starts) point into it, and it is removed at the end. A run killed by SIGKILL (or the
+    OOM killer) left its FMU staging folders, gcc's assembler files and fmpy's extractions in
+    /tmp for good (issue 24); now they stay in the cache, and the next run on this host
+    removes the folders of processes that are gone."""
+    import secrets
+    import shutil
+    import socket
+    import tempfile
+    base = Path(root) / TMP_DIR
+    base.mkdir(parents=True, exist_ok=True)
+    host = socket.gethostname()
+    for d in base.iterdir():  # left by killed runs of this host (another host's: its own)
+        h, _, rest = d.name.rpartition("-")[0].rpartition("-")
+        try:
+            pid = int(rest)
+        except ValueError:
+            continue
+        if h == host and pid != os.getpid() and not _pid_alive(pid):
+            shutil.rmtree(d, ignore_errors=True)
+    d = base / f"{host}-{os.getpid()}-{secrets.token_hex(4)}"
+    d.mkdir()
+    old_tempdir, old_env = tempfile.tempdir, os.environ.get("TMPDIR")
+    tempfile.tempdir, os.environ["TMPDIR"] = str(d), str(d)
+    try:
+        yield d
+    finally:
+        tempfile.tempdir = old_tempdir
+        if old_env is None:
+            os.environ.pop("TMPDIR", None)
+        else:
+            os.environ["TMPDIR"] = old_env
+        shutil.rmtree(d, ignore_errors=True)

@@ -7,6 +7,7 @@ write placeholder results.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import signal
 import sys
 import threading
@@ -137,10 +138,16 @@ def _dispatch(args: argparse.Namespace) -> int:
         raise NotImplementedStage(f"'fingervib {args.verb}' is not implemented yet")
     check_args(args.verb, args, config)  # before any computation: flags, --out, the cache
     from fingervib import master_kernel
+    from fingervib.cache import default_cache_dir, run_temp_dir
+    from fingervib.preflight import NO_CACHE
     master_kernel.set_cache_root(getattr(args, "cache_dir", None))  # the C loop's build dir
     progress = enable_progress(getattr(args, "quiet", False))
     try:
-        return int(verb(config, args) or 0)
+        with contextlib.ExitStack() as stack:
+            if args.verb not in NO_CACHE:  # temporaries in the cache: a kill leaves no /tmp
+                stack.enter_context(run_temp_dir(getattr(args, "cache_dir", None)
+                                                  or default_cache_dir()))
+            return int(verb(config, args) or 0)
     finally:  # main() may be called many times in one process (tests): no duplicate lines
         disable_progress(progress)
 

@@ -40,3 +40,57 @@ def test_an_entry_lacking_a_field_is_recomputed_with_the_file_named(tmp_path, ca
     assert c.load("sweep", k) is None
     err = capsys.readouterr().err
     assert drop in err and c.paths("sweep", k)[0].name in err
+
+
+_KILLED_RUN = '''
+import subprocess, sys, tempfile, time
+from pathlib import Path
+from fingervib.cache import run_temp_dir
+with run_temp_dir(Path(sys.argv[1])) as d:
+    Path(tempfile.mkdtemp(prefix="fingerfe_stage_"), "FingerFE.fmu").write_bytes(b"x")
+    subprocess.run(["sh", "-c", 'echo asm > "$TMPDIR/ccXXXXXX.s"'], check=True)  # as gcc
+    print("ready", flush=True)
+    time.sleep(60)
+'''
+
+
+def test_a_killed_runs_temporaries_stay_in_the_cache_and_the_next_run_removes_them(tmp_path):
+    """A process in ``run_temp_dir`` (what every cache-using verb runs in) writes a tempfile
+    folder and has a child write into ``$TMPDIR``, then is killed by SIGKILL: nothing in the
+    system temp directory (its own here), both files under ``<cache>/tmp``; the next
+    ``run_temp_dir`` on this host removes that folder and keeps those of live processes and
+    of other hosts."""
+    import os
+    import signal
+    import socket
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    from fingervib.cache import run_temp_dir
+    root = Path(__file__).resolve().parents[2]
+    system_tmp, cache = tmp_path / "system_tmp", tmp_path / "cache"
+    system_tmp.mkdir()
+    env = {**os.environ, "TMPDIR": str(system_tmp), "PYTHONPATH": str(root)}
+    p = subprocess.Popen([sys.executable, "-c", _KILLED_RUN, str(cache)], env=env,
+                         stdout=subprocess.PIPE, text=True)
+    try:
+        assert p.stdout.readline().strip() == "ready"
+    finally:
+        p.send_signal(signal.SIGKILL)
+        p.wait(30)
+    assert list(system_tmp.iterdir()) == []
+    (dead,) = (cache / "tmp").iterdir()
+    assert sorted(f.name for f in dead.rglob("*") if f.is_file()) == ["FingerFE.fmu",
+                                                                       "ccXXXXXX.s"]
+    host = socket.gethostname()
+    live, other = cache / "tmp" / f"{host}-1-00000000", cache / "tmp" / "elsewhere-2-00000000"
+    live.mkdir()
+    other.mkdir()
+    before = tempfile.gettempdir()
+    with run_temp_dir(cache) as d:
+        assert tempfile.gettempdir() == os.environ["TMPDIR"] == str(d)
+        assert sorted(x.name for x in (cache / "tmp").iterdir()) == sorted(
+            [d.name, live.name, other.name])
+    assert tempfile.gettempdir() == before and not d.exists()
