@@ -258,7 +258,7 @@ def test_a_c_program_without_python_runs_the_fmu(modal_stack_path, modal_fmu, tm
     unz = tmp_path / "fmu"
     with zipfile.ZipFile(modal_fmu) as z:
         z.extractall(unz)
-    lib = next((unz / "binaries").glob("*/FingerFE_native.*"))
+    lib = next((unz / "binaries" / native_fmu.platform_folder()).glob("FingerFE_native.*"))  # not win64's
     from fmpy import read_model_description
     guid = read_model_description(str(modal_fmu)).guid
     n = 300
