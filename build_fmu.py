@@ -1,4 +1,4 @@
-"""Build the finger FMUs: ``python build_fmu.py [--rom FILE.npz] [--preset P] [--out DIR] [--native] [--fmi3]``.
+"""Build the finger FMUs: ``python build_fmu.py [--rom FILE.npz] [--preset P] [--out DIR] [--native] [--fmi3] [--platforms linux64,win64]``.
 
 The command the design card names; it works on a fresh clone. Without ``--rom`` it computes the
 finger's ROM stack for ``--preset`` with the application's stages (mesh → the shipped preload
@@ -6,7 +6,8 @@ states → ROMs at the configured grip levels, ``fingervib.stages.rom.rom_stack_
 it from the cache (``$FINGERVIB_CACHE``), and then builds ``FingerFE.fmu`` and, where gcc is
 installed, ``FingerFE_native.fmu``. The default preset is ``default``, the preset of
 ``fingervib run`` and of the README's results: the FMU contains the same ROMs as a run (a run's
-cache is reused); ``--preset coarse`` builds a quicker, coarser finger.
+cache is reused); ``--preset coarse`` builds a quicker, coarser finger. The native FMUs carry a
+win64 DLL too when MinGW-w64 (``x86_64-w64-mingw32-gcc``) is on PATH (``--platforms``).
 
 The builder itself is ``fmu_src.build`` (inside the package, so that installing fingervib never
 installs or imports this root script); only this script imports ``fingervib``.

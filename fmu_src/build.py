@@ -4,8 +4,13 @@ needed at run time). The command ``python build_fmu.py`` at the repository root 
 wrapper around :func:`main` (kept there because the design card names it).
 
     python build_fmu.py [--rom FILE.npz] [--preset coarse|default|fine] [--out DIR] [--native] [--fmi3]
+                        [--platforms linux64,win64]
 
 ``--fmi3`` adds ``FingerFE_native_fmi3.fmu``, the native FMU as FMI 3.0 co-simulation.
+``--platforms`` lists the platforms the native FMUs carry binaries for: this one always, win64
+cross-compiled with MinGW-w64 (``x86_64-w64-mingw32-gcc``). Without it every cross target
+whose compiler is on PATH is added; a missing cross compiler leaves that platform out with one
+line on stderr and never fails the build.
 
 Without ``--rom`` the root script computes the ROM stack of ``--preset`` with the application's
 stages (from the shipped preload states; reused from the cache when present), because only it
@@ -70,26 +75,34 @@ def _load_stack(rom):
     return rom, stack
 
 
-def build_native_fmu(rom: str | Path | None = None, out: str | Path = ".", fmi_version: int = 2) -> Path:
+def build_native_fmu(rom: str | Path | None = None, out: str | Path = ".", fmi_version: int = 2,
+                     platforms=None) -> Path:
     """Build ``FingerFE_native.fmu`` (plain C, gcc; with ``fmi_version=3``
-    ``FingerFE_native_fmi3.fmu``, FMI 3.0) into ``out`` and return its path."""
+    ``FingerFE_native_fmi3.fmu``, FMI 3.0) into ``out`` and return its path; ``platforms``:
+    the cross targets to add (``native_fmu.select_targets``; None: those whose compiler is found)."""
+    import zipfile
+
     from .native_fmu import NativeBuildError, build_native_fmu as _build
 
     rom, stack = _load_stack(rom)
     try:
-        fmu = _build(stack, out, fmi_version=fmi_version)
+        fmu = _build(stack, out, fmi_version=fmi_version, platforms=platforms)
     except NativeBuildError as exc:
         raise BuildError(str(exc)) from exc
+    with zipfile.ZipFile(fmu) as z:
+        plats = sorted({n.split("/")[1] for n in z.namelist() if n.startswith("binaries/") and n.count("/") == 2})
     print(f"built {fmu} from {rom} ({stack.n_levels} grip levels "
-          f"{stack.grip_range_N[0]:g}-{stack.grip_range_N[1]:g} N, native C, FMI {fmi_version}.0)")
+          f"{stack.grip_range_N[0]:g}-{stack.grip_range_N[1]:g} N, native C, FMI {fmi_version}.0, "
+          f"binaries {', '.join(plats)})")
     return fmu
 
 
-def build_fmu(rom: str | Path | None = None, out: str | Path = ".", native: bool = False) -> Path:
-    """Build ``FingerFE.fmu`` (or with ``native`` ``FingerFE_native.fmu``) into ``out`` from the
-    ROM stack ``rom`` and return its path."""
+def build_fmu(rom: str | Path | None = None, out: str | Path = ".", native: bool = False,
+              platforms=None) -> Path:
+    """Build ``FingerFE.fmu`` (or with ``native`` ``FingerFE_native.fmu``, for ``platforms``)
+    into ``out`` from the ROM stack ``rom`` and return its path."""
     if native:
-        return build_native_fmu(rom, out)
+        return build_native_fmu(rom, out, platforms=platforms)
     rom, stack = _load_stack(rom)
     from pythonfmu import FmuBuilder
 
@@ -163,6 +176,12 @@ def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=Non
     parser.add_argument("--fmi3", action="store_true",
                         help="also build FingerFE_native_fmi3.fmu: the native FMU as FMI 3.0 "
                              "co-simulation (same C core; needs gcc)")
+    from .native_fmu import platform_names
+    parser.add_argument("--platforms", type=_platform_list, default=None, metavar="LIST",
+                        help=f"comma-separated platforms of the native FMUs' binaries, of "
+                             f"{','.join(platform_names())} (this platform's is always built; "
+                             f"default: every cross target whose compiler is on PATH; a missing "
+                             f"cross compiler leaves its platform out with a message)")
     args = parser.parse_args(argv)
     # SIGTERM as Ctrl-C: the same clean exit with one line (143 = 128 + 15)
     prev = signal.signal(signal.SIGTERM, _raise_terminated)
@@ -171,16 +190,16 @@ def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=Non
         if rom is None and compute_rom is not None:
             rom = compute_rom(args.preset, args.config)
         if args.native:
-            build_native_fmu(rom, args.out)
+            build_native_fmu(rom, args.out, platforms=args.platforms)
         else:
             build_fmu(rom, args.out)
             from .native_fmu import c_compiler
             if c_compiler() is not None:
-                build_native_fmu(rom, args.out)
+                build_native_fmu(rom, args.out, platforms=args.platforms)
             else:
                 print("build_fmu: no C compiler (gcc): FingerFE_native.fmu not built", file=sys.stderr)
         if args.fmi3:  # after the FMI 2 FMUs: the same ROM, a separate file
-            build_native_fmu(rom, args.out, fmi_version=3)
+            build_native_fmu(rom, args.out, fmi_version=3, platforms=args.platforms)
     except BuildError as exc:
         print(f"build_fmu: error: {exc}", file=sys.stderr)
         return 2
@@ -193,6 +212,18 @@ def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=Non
     finally:
         signal.signal(signal.SIGTERM, prev)
     return 0
+
+
+def _platform_list(text: str) -> list[str]:
+    """``--platforms``: comma-separated known platform names (an unknown one: a usage error
+    before anything is built)."""
+    from .native_fmu import platform_names
+    names = [p.strip() for p in text.split(",") if p.strip()]
+    unknown = [n for n in names if n not in platform_names()]
+    if not names or unknown:
+        raise argparse.ArgumentTypeError(f"unknown platform(s) {', '.join(unknown) or '(none)'}: "
+                                         f"choose from {', '.join(platform_names())}")
+    return names
 
 
 class _Terminated(KeyboardInterrupt):

@@ -23,6 +23,18 @@ What this module does (``build_native_fmu``):
    it and zips the FMU with regular-file modes. The C source, the header ``native/fv_common.h``
    it shares with ``native/statespace.c`` and the FMI headers go into ``sources/`` as well, so
    the FMU can be compiled for another platform.
+5. cross-compiles the same source for the other platforms of ``TARGETS`` whose compiler is on
+   PATH (``platforms``): win64 with Debian's MinGW-w64 GCC (``x86_64-w64-mingw32-gcc``,
+   ``apt-get install gcc-mingw-w64-x86-64``) into ``binaries/win64/`` (FMI 3:
+   ``binaries/x86_64-windows/``). The C code needs no BLAS or LAPACK (its products and matrix
+   exponential are plain loops) and nothing of POSIX on Windows (``_aligned_malloc``, ``/C:/``
+   resource URIs), so the DLL is the same source with the same flags, libgcc linked statically:
+   it imports only KERNEL32.dll and msvcrt.dll, present on every Windows. Why MinGW and not zig
+   (``ziglang`` on PyPI): it is GCC 12.2 like the linux64 build, so both binaries run the same
+   optimiser on the same source and give the same floating-point results (tests compare them
+   under Wine), and it is a ~25 s apt install (56 MB, gcc-mingw-w64-x86-64-win32); zig's clang is the way to darwin and linux aarch64,
+   not done yet. A missing cross compiler never fails the build: that platform is left out with
+   a one-line message naming the compiler.
 
 FMI 3.0 (``fmi_version=3``): ``native/fingerfe_native3.c`` includes ``fingerfe_native.c`` (its
 fmi2* functions renamed internal by FMI2_FUNCTION_PREFIX) and maps the FMI 3.0 API onto it, so
@@ -48,9 +60,11 @@ import hashlib
 import shutil
 import struct
 import subprocess
+import sys
 import tempfile
 import uuid
 import zipfile
+from dataclasses import dataclass
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement, tostring
 
@@ -345,32 +359,121 @@ def c_compiler() -> str | None:
     return shutil.which("gcc") or shutil.which("cc")
 
 
-def compile_library(out_dir: Path, cc: str | None = None, fmi_version: int = 2) -> Path:
-    """Compile the C source (FMI 2, or the FMI 3 wrapper) into
-    ``out_dir/<identifier>.<so|dylib|dll>`` and return the path."""
-    cc = cc or c_compiler()
-    if cc is None:
-        raise NativeBuildError("no C compiler (gcc or cc) found: install gcc to build the native FMU, "
-                               "or use the pythonfmu FMU (build_fmu.py without --native)")
+@dataclass(frozen=True)
+class Target:
+    """A platform the native FMUs can carry a binary for."""
+    name: str                     # FMI 2 platform folder (binaries/<name>/)
+    fmi3: str                     # FMI 3 platform tuple (binaries/<fmi3>/)
+    suffix: str                   # shared-library file suffix
+    compilers: tuple[str, ...]    # the compiler, first found on PATH
+    install: str                  # how to get it (the message when it is missing)
+    flags: tuple[str, ...] = ()   # added to CFLAGS
+
+
+#: Cross targets (the host's own binary is always built, with ``c_compiler``). win64: MinGW-w64
+#: GCC (module docstring); -static-libgcc so that the DLL needs no libgcc_s_seh-1.dll, -s
+#: (stripped) because MinGW leaves its static runtime's symbols in (240 KB instead of 60 KB).
+TARGETS = {
+    "win64": Target("win64", "x86_64-windows", ".dll", ("x86_64-w64-mingw32-gcc",),
+                    "apt-get install gcc-mingw-w64-x86-64", ("-static-libgcc", "-s")),
+}
+
+
+def host_target() -> Target:
+    """This platform as a :class:`Target` (compiler: ``c_compiler``)."""
     plat = platform_folder()
     ext = {"linux": ".so", "darwin": ".dylib", "win": ".dll"}
     suffix = next((e for k, e in ext.items() if plat.startswith(k)), ".so")
-    lib = out_dir / f"{MODEL_IDENTIFIER}{suffix}"
+    return Target(plat, platform_folder(3), suffix, ("gcc", "cc"), "install gcc")
+
+
+def target_compiler(target: Target) -> str | None:
+    """Path of ``target``'s C compiler, or None."""
+    if target.name == platform_folder():
+        return c_compiler()
+    return next((p for p in map(shutil.which, target.compilers) if p), None)
+
+
+def platform_names() -> list[str]:
+    """Every platform name ``platforms`` accepts: this one and the cross targets."""
+    return [platform_folder()] + [n for n in TARGETS if n != platform_folder()]
+
+
+_SAID: set[str] = set()
+
+
+def _say_once(msg: str) -> None:
+    """``msg`` on stderr unless this process said it already (a run builds several FMUs)."""
+    if msg not in _SAID:
+        _SAID.add(msg)
+        print(msg, file=sys.stderr)
+
+
+def select_targets(platforms=None, say=None) -> list[tuple[Target, str]]:
+    """(target, compiler) of each platform to build: this platform's first (always: a missing
+    host compiler is the caller's NativeBuildError), then the requested cross targets
+    (``platforms``: names or a comma-separated string; None: every cross target whose compiler
+    is found). A cross target whose compiler is missing is left out with one line through
+    ``say`` (default: stderr, once per process and platform) naming the compiler; an unknown
+    name is a NativeBuildError."""
+    say = say or _say_once
+    host = host_target()
+    if isinstance(platforms, str):
+        platforms = [p for p in platforms.split(",") if p.strip()]
+    names = [p.strip() for p in platforms] if platforms is not None else list(TARGETS)
+    unknown = [n for n in names if n != host.name and n not in TARGETS]
+    if unknown:
+        raise NativeBuildError(f"unknown platform(s) {', '.join(unknown)}: choose from "
+                               f"{', '.join(platform_names())}")
+    chosen = [(host, target_compiler(host))]
+    for n in dict.fromkeys(names):
+        if n == host.name:
+            continue
+        cc = target_compiler(TARGETS[n])
+        if cc is None:
+            say(f"native FMU: no {n} binary: cross compiler {TARGETS[n].compilers[0]} not found "
+                f"on PATH ({TARGETS[n].install}); built without it")
+        else:
+            chosen.append((TARGETS[n], cc))
+    return chosen
+
+
+def compile_c(src: Path, lib: Path, cc: str, includes, extra=(), target: Target | None = None) -> Path:
+    """``cc CFLAGS [target flags] [extra] -I... src -o lib -lm``; a failure or any warning is a
+    NativeBuildError (warnings are bugs in these sources, on every platform)."""
+    flags = target.flags if target else ()
+    cmd = [cc, *CFLAGS, *flags, *extra]
+    for d in includes:
+        cmd += ["-I", str(d)]
+    cmd += [str(src), "-o", str(lib), "-lm"]
+    r = subprocess.run(cmd, capture_output=True, text=True)
+    where = f" for {target.name}" if target else ""
+    if r.returncode != 0:
+        raise NativeBuildError(f"compiling {src.name}{where} failed:\n{' '.join(cmd)}\n{r.stderr}")
+    if r.stderr.strip():
+        raise NativeBuildError(f"compiler warnings in {src.name}{where}:\n{r.stderr}")
+    return lib
+
+
+def compile_library(out_dir: Path, cc: str | None = None, fmi_version: int = 2,
+                    target: Target | None = None) -> Path:
+    """Compile the C source (FMI 2, or the FMI 3 wrapper) for ``target`` (default: this
+    platform) into ``out_dir/<identifier>.<so|dylib|dll>`` and return the path."""
+    target = target or host_target()
+    cc = cc or target_compiler(target)
+    if cc is None:
+        if target.name != platform_folder():
+            raise NativeBuildError(f"no {target.name} cross compiler ({target.compilers[0]}): "
+                                   f"{target.install}")
+        raise NativeBuildError("no C compiler (gcc or cc) found: install gcc to build the native FMU, "
+                               "or use the pythonfmu FMU (build_fmu.py without --native)")
+    lib = out_dir / f"{MODEL_IDENTIFIER}{target.suffix}"
     if fmi_version == 3:
         # hidden by default: only the fmi3* functions (FMI3_Export) leave the library, not the
-        # wrapped fmi2 ones
-        src = C_SOURCE3
-        cmd = [cc, *CFLAGS, "-fvisibility=hidden", "-I", str(fmi_headers_dir()), "-I", str(fmi3_headers_dir()),
-               str(src), "-o", str(lib), "-lm"]
-    else:
-        src = C_SOURCE
-        cmd = [cc, *CFLAGS, "-I", str(fmi_headers_dir()), str(src), "-o", str(lib), "-lm"]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    if r.returncode != 0:
-        raise NativeBuildError(f"compiling {src.name} failed:\n{' '.join(cmd)}\n{r.stderr}")
-    if r.stderr.strip():  # warnings are bugs in this source: surface them
-        raise NativeBuildError(f"compiler warnings in {src.name}:\n{r.stderr}")
-    return lib
+        # wrapped fmi2 ones (on Windows only the dllexport ones are exported anyway)
+        return compile_c(C_SOURCE3, lib, cc, [fmi_headers_dir(), fmi3_headers_dir()],
+                         ["-fvisibility=hidden"], target)
+    return compile_c(C_SOURCE, lib, cc, [fmi_headers_dir()], (), target)
 
 
 def fmi2_sources(c_source: Path) -> list[tuple[str, bytes]]:
@@ -404,25 +507,35 @@ def zip_put(z: zipfile.ZipFile, name: str, data: bytes, mode: int = ZIP_FILE_MOD
     z.writestr(info, data)
 
 
-def build_native_fmu(stack: RomStack, out: str | Path, cc: str | None = None, fmi_version: int = 2) -> Path:
+def build_native_fmu(stack: RomStack, out: str | Path, cc: str | None = None, fmi_version: int = 2,
+                     platforms=None) -> Path:
     """Write ``out/FingerFE_native.fmu`` (FMI 2.0) or with ``fmi_version=3``
     ``out/FingerFE_native_fmi3.fmu`` (FMI 3.0) for ``stack`` and return its path (see module
-    docstring)."""
+    docstring). ``cc``: this platform's compiler; ``platforms``: the cross targets to add
+    (:func:`select_targets`; None: those whose compiler is found)."""
     if fmi_version not in (2, 3):
         raise NativeBuildError(f"FMI version {fmi_version!r}: 2 or 3")
+    targets = select_targets(platforms)
     data, guid = native_data(stack)
     md = model_description(stack, guid) if fmi_version == 2 else model_description_fmi3(stack, guid)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     fmu = out / (f"{MODEL_IDENTIFIER}.fmu" if fmi_version == 2 else FMU3_NAME)
     with tempfile.TemporaryDirectory(prefix="fingerfe_native_") as tmp:
-        lib = compile_library(Path(tmp), cc, fmi_version)
+        libs = []
+        for i, (target, tcc) in enumerate(targets):
+            d = Path(tmp) / target.name
+            d.mkdir()
+            lib = compile_library(d, cc if i == 0 and cc else tcc, fmi_version, target)
+            folder = target.fmi3 if fmi_version == 3 else target.name
+            libs.append((f"binaries/{folder}/{lib.name}", lib.read_bytes()))
         with partial_file(fmu) as part, zipfile.ZipFile(part, "w", zipfile.ZIP_DEFLATED) as z:
             def put(name, data, mode=ZIP_FILE_MODE):
                 zip_put(z, name, data, mode)
 
             put("modelDescription.xml", md)
-            put(f"binaries/{platform_folder(fmi_version)}/{lib.name}", lib.read_bytes(), ZIP_EXEC_MODE)
+            for name, blob in libs:
+                put(name, blob, ZIP_EXEC_MODE)
             put(f"resources/{DATA_FILE}", data)
             for name, src in fmi2_sources(C_SOURCE):
                 put(name, src)

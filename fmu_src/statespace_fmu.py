@@ -6,6 +6,9 @@ whole rig with no Python. The C code steps ``x' = A x + B u, y = C x + D u`` by 
 zero-order hold (the discretisation ``fmu_src.stepper.zoh`` / python-control's ``c2d(..., 'zoh')``
 compute), so a block behaves as ``fingervib.cosim.ZohBlock`` with the same held inputs.
 
+Binaries: this platform's and, where MinGW-w64 is on PATH, win64's, compiled from the same
+``statespace.c`` (``native_fmu.select_targets``; a missing cross compiler is one line on stderr).
+
 ModelStructure: an output depends on exactly the inputs of its non-zero ``D`` row (a constant
 factor: ``dependenciesKind="constant"``); in initialization mode the outputs are ``C x0 + D u``,
 so the same dependencies hold there.
@@ -15,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import math
 import struct
-import subprocess
 import tempfile
 import uuid
 import zipfile
@@ -25,9 +27,9 @@ from xml.etree.ElementTree import SubElement, tostring
 
 import numpy as np
 
-from .native_fmu import (CFLAGS, ZIP_EXEC_MODE, NativeBuildError, c_compiler, fmi2_cosimulation,
+from .native_fmu import (ZIP_EXEC_MODE, NativeBuildError, compile_c, fmi2_cosimulation,
                          fmi2_model_description_root, fmi2_sources, fmi_headers_dir, log_categories,
-                         platform_folder, zip_put)
+                         select_targets, zip_put)
 from .variables import UNBOUNDED, _BASE_UNITS, _QUANTITY
 
 HERE = Path(__file__).resolve().parent
@@ -99,26 +101,32 @@ def model_description(model_name: str, identifier: str, guid: str, description: 
 
 
 def build_statespace_fmu(out, identifier: str, A, B, C, D, inputs: list[Signal], outputs: list[Signal],
-                         description: str, x0=None, cc: str | None = None) -> Path:
-    """Write ``out/<identifier>.fmu`` for the state-space model and return its path."""
+                         description: str, x0=None, cc: str | None = None, platforms=None) -> Path:
+    """Write ``out/<identifier>.fmu`` for the state-space model and return its path: this
+    platform's binary (compiler ``cc``, default ``c_compiler``) and those of ``platforms``
+    (``native_fmu.select_targets``: None adds every cross target whose compiler is found)."""
     data, guid = statespace_data(A, B, C, D, x0)
     md = model_description(identifier, identifier, guid, description, inputs, outputs, D)
-    cc = cc or c_compiler()
+    targets = select_targets(platforms)
+    cc = cc or targets[0][1]
     if cc is None:
         raise NativeBuildError("no C compiler (gcc or cc) found: install gcc to build the state-space FMUs")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     fmu = out / f"{identifier}.fmu"
     with tempfile.TemporaryDirectory(prefix="statespace_fmu_") as tmp:
-        lib = Path(tmp) / f"{identifier}.so"
-        cmd = [cc, *CFLAGS, "-I", str(fmi_headers_dir()), str(C_SOURCE), "-o", str(lib), "-lm"]
-        r = subprocess.run(cmd, capture_output=True, text=True)
-        if r.returncode != 0 or r.stderr.strip():  # warnings are bugs in this source too
-            raise NativeBuildError(f"compiling {C_SOURCE.name} failed:\n{' '.join(cmd)}\n{r.stderr}")
+        libs = []
+        for i, (target, tcc) in enumerate(targets):
+            (Path(tmp) / target.name).mkdir()
+            lib = Path(tmp) / target.name / f"{identifier}{target.suffix}"
+            # a failure or warning is a NativeBuildError: warnings are bugs in this source too
+            compile_c(C_SOURCE, lib, cc if i == 0 else tcc, [fmi_headers_dir()], (), target)
+            libs.append((f"binaries/{target.name}/{lib.name}", lib.read_bytes()))
         part = fmu.with_name(fmu.name + ".part")
         with zipfile.ZipFile(part, "w", zipfile.ZIP_DEFLATED) as z:
             zip_put(z, "modelDescription.xml", md)
-            zip_put(z, f"binaries/{platform_folder()}/{lib.name}", lib.read_bytes(), ZIP_EXEC_MODE)
+            for name, blob in libs:
+                zip_put(z, name, blob, ZIP_EXEC_MODE)
             zip_put(z, f"resources/{DATA_FILE}", data)
             for name, src in fmi2_sources(C_SOURCE):
                 zip_put(z, name, src)
