@@ -2,7 +2,7 @@
 continuation``), for calibration and design studies that change a few parameters at a time.
 
 Candidates are the cached states (their ``*.source.json`` records the preload inputs they were
-computed with, :func:`record_inputs`) and the shipped states of the embedded default
+computed with, ``stages.preload_inputs.record_inputs``) and the shipped states of the embedded default
 configuration, at the same grip target, preset, mesh and preload code, whose non-numeric
 inputs (soft-tissue pressure order, contact node set, ...) equal the request's. The nearest is
 the one with the smallest summed relative change of the numeric inputs. Its parameters are
@@ -21,7 +21,7 @@ from fingervib.config import Config, _build
 from fingervib.labels import grip_label
 from fingervib.progress import log
 
-#: the Config sections a preload depends on (``stages.preload.preload_inputs``)
+#: the Config sections a preload depends on (``stages.preload_inputs.preload_inputs``)
 SECTIONS = ("materials", "joints", "palm_arm", "contact")
 
 
@@ -77,7 +77,7 @@ def distance(inputs_a: dict, inputs_b: dict) -> float:
 def interpolate(config: Config, inputs_from: dict, lam: float) -> Config:
     """``config`` with its preload inputs at λ along the straight path from ``inputs_from``
     (λ = 0) to its own (λ = 1)."""
-    from fingervib.stages.preload import preload_inputs
+    from fingervib.stages.preload_inputs import preload_inputs
     to = preload_inputs(config)
     mixed = _lerp(inputs_from, to, lam, "preload")
     sections = {s: _build(type(getattr(config, s)), mixed[s], s) for s in SECTIONS}
@@ -86,18 +86,11 @@ def interpolate(config: Config, inputs_from: dict, lam: float) -> Config:
     return dataclasses.replace(config, grip=grip, **sections)
 
 
-def record_inputs(source: dict, config: Config, preset: str, grip_N: float, mesh) -> dict:
-    """``source`` (a ``*.source.json`` record) with what the state was computed from."""
-    from fingervib.stages.preload import preload_inputs
-    return dict(source, inputs=preload_inputs(config), preset=preset, grip_N=float(grip_N),
-                mesh_hash=mesh.content_hash())
-
-
 def candidates(config: Config, mesh, preset: str, grip_N: float, cache) -> list:
     """``[(distance, path, inputs)]`` of the stored states this request can continue from,
     nearest first (module docstring)."""
     from fingervib.config import config_from_dict
-    from fingervib.stages.preload import preload_inputs, preload_path
+    from fingervib.stages.preload_inputs import preload_inputs, preload_path
     from fingervib.stages.shipped import read_preload_source, shipped_preload_path
     want = preload_inputs(config)
     found = {}
@@ -131,7 +124,7 @@ def continued_state(config: Config, mesh, preset: str, grip_N: float, cache):
     the continuation failed: said in one line). The caller stores it."""
     from fe_core.preload import (GripPreloadError, PreloadParams, PreloadState,
                                  continue_preload, equilibrium_check)
-    from fingervib.stages.preload import preload_setup
+    from fingervib.stages.preload_inputs import preload_setup
     for d, path, inputs in candidates(config, mesh, preset, grip_N, cache)[:1]:
         try:
             start = PreloadState.load(path)

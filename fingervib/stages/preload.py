@@ -6,59 +6,21 @@ changing anything the preload depends on never serves a stale state. A level the
 reach is recorded beside its cache entry (``*.unreachable.json``)."""
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
 import json
 from pathlib import Path
 
 import numpy as np
 
 from fe_core.geometry import SEGMENTS
-from fingervib.cache import StageCache, atomic_write_text, key_lock, stage_key
+from fingervib.cache import StageCache, atomic_write_text, key_lock
 from fingervib.errors import CacheCorruptError
 from fingervib.config import Config
 from fingervib.labels import grip_label
 from fingervib.progress import log
-from fingervib.stages.continuation import record_inputs
-from fingervib.stages.mesh import fe_params
+from fingervib.stages.preload_inputs import (preload_inputs, preload_path, preload_setup,
+                                             record_inputs)
 from fingervib.stages.shipped import (read_preload_source, serve_shipped_preload,
                                       shipped_preload_path, source_path)
-
-
-PRESSURE_ORDER = {"constant": 0, "linear": 1}   # grip.soft_tissue_pressure → PreloadParams
-
-
-def preload_inputs(config: Config) -> dict:
-    """What a preload state depends on besides the mesh and the grip target: materials,
-    joints, palm/arm, contact and the moment ratio — not the grip levels asked for, the
-    frequency grid, the excitation or the solver (so changing those reuses the states)."""
-    from fe_core.preload import PRELOAD_CODE_VERSION
-    return {"code": PRELOAD_CODE_VERSION,
-            "materials": dataclasses.asdict(config.materials),
-            "joints": dataclasses.asdict(config.joints),
-            "palm_arm": dataclasses.asdict(config.palm_arm),
-            "contact": dataclasses.asdict(config.contact),
-            "moment_ratio": [float(x) for x in config.grip.moment_ratio_dip_pip_mcp],
-            "soft_tissue_pressure": config.grip.soft_tissue_pressure}
-
-
-@dataclass(frozen=True)
-class PreloadInput:
-    """Everything a preloaded state depends on; :meth:`key` is its cache key and the name of
-    its shipped file (so it must not change for the same inputs: the shipped states are named
-    by it)."""
-    inputs: dict            # :func:`preload_inputs`
-    preset: str
-    grip_N: float
-    mesh_hash: str
-
-    def key(self) -> str:
-        return stage_key("preload", self.inputs, self.preset, self.grip_N, self.mesh_hash)
-
-
-def preload_path(config: Config, mesh, preset: str, grip_N: float, cache: StageCache):
-    key = PreloadInput(preload_inputs(config), preset, float(grip_N), mesh.content_hash()).key()
-    return cache.root / "preload" / f"preload_{grip_label(grip_N)}N_{key}.npz"
 
 
 def preload_source(config: Config, mesh, preset: str, grip_N: float, cache: StageCache) -> dict:
@@ -73,19 +35,6 @@ def load_preload(path):
     except Exception as exc:  # never return a state we cannot trust
         raise CacheCorruptError(f"preload cache {path} cannot be read ({exc}); delete it to "
                                 f"recompute this grip level — other levels are untouched") from None
-
-
-def preload_setup(config: Config, mesh):
-    """``fe_core.preload.PreloadSetup`` of the config's materials, joints, palm/arm, contact
-    and grip parameters on ``mesh`` (what every preload of this config solves)."""
-    from fe_core.preload import PreloadParams, build_preload
-    materials, palm, joints, contact = fe_params(config)
-    params = PreloadParams(moment_ratio=tuple(config.grip.moment_ratio_dip_pip_mcp),
-                           friction_coefficient=config.contact.friction_coefficient,
-                           backend=config.solver.backend,
-                           pressure_order=PRESSURE_ORDER[config.grip.soft_tissue_pressure],
-                           contact_nodes=config.contact.nodes)
-    return build_preload(mesh, materials, palm, joints, contact, params)
 
 
 def preload_stage(config: Config, mesh, preset: str, grip_N: float, cache: StageCache,

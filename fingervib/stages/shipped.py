@@ -2,7 +2,7 @@
 
 The coarse and default presets' states of the embedded default configuration ship in
 ``fingervib/preload_states/<preset>/``, named exactly as the cache names them
-(``fingervib.stages.preload.preload_path``: the grip and the hash of everything the state
+(``fingervib.stages.preload_inputs.preload_path``: the grip and the hash of everything the state
 depends on), so a file is only ever found for the inputs it was computed from. A shipped file
 is copied into the cache only after its equilibrium is re-evaluated with the installed code;
 the record of that check is kept beside the cache entry (``*.source.json``) and reported as

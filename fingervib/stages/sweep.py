@@ -43,7 +43,7 @@ class SweepResult:
 def model_inputs(config: Config, preset: str) -> dict:
     """What the FE model a sweep or a ROM solves depends on besides the mesh and the grip:
     materials, joints, palm/arm, element order and, with the preload on, everything the
-    preloaded state depends on (``stages.preload.preload_inputs``, contact included). Not the
+    preloaded state depends on (``stages.preload_inputs.preload_inputs``, contact included). Not the
     frequencies, the excitation (T is formed from the stored responses per handle direction),
     the solver's backend or workers (where and how a solve runs, not what it gives), the shaker
     or the other grip levels asked for."""
