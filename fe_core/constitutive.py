@@ -231,3 +231,103 @@ def linear_tangent(mu: float, K: float) -> np.ndarray:
     lam = K - 2.0 * mu / 3.0
     return (lam * np.einsum("ij,kl->ijkl", d, d)
             + mu * (np.einsum("ik,jl->ijkl", d, d) + np.einsum("il,jk->ijkl", d, d)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Closed-form tangents (the fast element kernels; equal to the complex-step ones to round-off)
+# ----------------------------------------------------------------------------------------------
+# Why: the complex-step tangent evaluates the stress nine times in complex arithmetic, which
+# was a third of the preload's assembly time (bench/bench_newton_profile.py). The formulas
+# below are the same derivatives written out; tests/fe_core/test_fast_assembly.py checks them
+# against the complex step to 1e-12 relative.
+
+def _outer(X, Y):
+    """X_iJ Y_kL as (..., 3, 3, 3, 3)."""
+    return X[..., :, :, None, None] * Y[..., None, None, :, :]
+
+
+def _cross(X, Y):
+    """X_iL Y_kJ as (..., 3, 3, 3, 3) [i, J, k, L]."""
+    return X[..., :, None, None, :] * _T(Y)[..., None, :, :, None]
+
+
+_I4 = np.einsum("ik,JL->iJkL", np.eye(3), np.eye(3))    # δ_ik δ_JL
+
+
+def _delta_ik(X):
+    """δ_ik X_JL as (..., 3, 3, 3, 3) [i, J, k, L]."""
+    e = np.eye(3)
+    return e[:, None, :, None] * X[..., None, :, None, :]
+
+
+def _delta_JL(X):
+    """X_ik δ_JL as (..., 3, 3, 3, 3) [i, J, k, L]."""
+    e = np.eye(3)
+    return X[..., :, None, :, None] * e[:, None, :]
+
+
+def svk_tangent(F: np.ndarray, mat: LinearElastic) -> np.ndarray:
+    """∂P/∂F of St Venant–Kirchhoff (Pa), (..., 3, 3, 3, 3)::
+
+        A_iJkL = δ_ik S_JL + λ F_iJ F_kL + μ F_iL F_kJ + μ (F Fᵀ)_ik δ_JL
+    """
+    lam, mu = lame(mat)
+    F = np.asarray(F, dtype=float)
+    E = 0.5 * (_T(F) @ F - np.eye(3))
+    S = lam * _tr(E)[..., None, None] * np.eye(3) + 2.0 * mu * E
+    B = F @ _T(F)
+    return _delta_ik(S) + lam * _outer(F, F) + mu * _cross(F, F) + mu * _delta_JL(B)
+
+
+def mr_iso_tangent_closed(F: np.ndarray, mat: MooneyRivlin) -> np.ndarray:
+    """∂P_iso/∂F (Pa), (..., 3, 3, 3, 3), in closed form (``mr_iso_tangent`` by the complex
+    step is the reference). With D1 = ∂Ī1/∂F, D2 = ∂Ī2/∂F (``mr_iso_stress``), H = F⁻ᵀ::
+
+        A = W1 ∂D1/∂F + W2 ∂D2/∂F + C11 (D1 ⊗ D2 + D2 ⊗ D1)
+        ∂D1/∂F = J^(-2/3) [2 I − ⁴⁄₃ (F⊗H + H⊗F) + ⁴⁄₉ I1 H⊗H + ⅔ I1 H⊠H]
+        ∂D2/∂F = −⁴⁄₃ D2⊗H + J^(-4/3) [4 F⊗F + 2 I1 I − 2 (δ C + F⊠F + B δ)
+                                        − ⁴⁄₃ H⊗(2 I1 F − 2 F C) + ⁴⁄₃ I2 H⊠H]
+
+    (X⊗Y)_iJkL = X_iJ Y_kL, (X⊠Y)_iJkL = X_iL Y_kJ, I = δ_ik δ_JL, (δ C)_iJkL = δ_ik C_LJ,
+    (B δ)_iJkL = (F Fᵀ)_ik δ_JL.
+    """
+    F = np.asarray(F, dtype=float)
+    C, I1, I2, J = _invariants_bar(F)
+    H = cof3(F) / J[..., None, None]
+    j23 = J ** (-2.0 / 3.0)
+    j43 = j23 * j23
+    a = j23 * I1 - 3.0
+    b = j43 * I2 - 3.0
+    W1 = mat.C10_Pa + mat.C11_Pa * b
+    W2 = mat.C01_Pa + mat.C11_Pa * a
+    FC = F @ C
+    B = F @ _T(F)
+    x = (..., None, None)
+    D1 = j23[x] * (2.0 * F - (2.0 / 3.0) * I1[x] * H)
+    D2 = j43[x] * (2.0 * I1[x] * F - 2.0 * FC - (4.0 / 3.0) * I2[x] * H)
+    y = (..., None, None, None, None)
+    HH = _outer(H, H)
+    HxH = _cross(H, H)
+    dD1 = j23[y] * (2.0 * _I4 - (4.0 / 3.0) * (_outer(F, H) + _outer(H, F))
+                    + (4.0 / 9.0) * I1[y] * HH + (2.0 / 3.0) * I1[y] * HxH)
+    dD2 = (-(4.0 / 3.0) * _outer(D2, H)
+           + j43[y] * (4.0 * _outer(F, F) + 2.0 * I1[y] * _I4
+                       - 2.0 * (_delta_ik(_T(C)) + _cross(F, F) + _delta_JL(B))
+                       - (4.0 / 3.0) * _outer(H, 2.0 * I1[x] * F - 2.0 * FC)
+                       + (4.0 / 3.0) * I2[y] * HxH))
+    A = W1[y] * dD1 + W2[y] * dD2
+    if mat.C11_Pa != 0.0:
+        A = A + mat.C11_Pa * (_outer(D1, D2) + _outer(D2, D1))
+    return A
+
+
+def mr_tangent_closed(F: np.ndarray, mat: MooneyRivlin) -> np.ndarray:
+    """∂P/∂F of the full eq. 1 (Pa) in closed form: the isochoric part plus, with H = F⁻ᵀ,
+    ∂(U'(J) cof F)/∂F = (U'' J² + U' J) H⊗H − U' J H⊠H."""
+    F = np.asarray(F, dtype=float)
+    J = det3(F)
+    H = cof3(F) / J[..., None, None]
+    Up, Upp = vol_dU(J, mat), vol_d2U(J, mat)
+    y = (..., None, None, None, None)
+    return (mr_iso_tangent_closed(F, mat) + (Upp * J * J + Up * J)[y] * _outer(H, H)
+            - (Up * J)[y] * _cross(H, H))
