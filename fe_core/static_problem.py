@@ -13,8 +13,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from .contact import (ContactHistory, PenaltyFrictionContactParams, augment_multipliers,
-                      contact_response, initial_history, max_penetration, update_history)
-from .hyperelastic import ElementGroup, assemble_internal
+                      contact_response, initial_history, max_penetration, node_contact,
+                      update_history)
+from .hyperelastic import ElementGroup, assemble_internal, local_response
 
 __all__ = ["constraint_map", "CylinderContact", "StaticProblem"]
 
@@ -74,6 +75,13 @@ class StaticProblem:
     rotations       ``fe_core.finite_rotation.FaceRotations`` or None: u = T q + N(q) with the
                     exact rigid motion of coupled faces (Jacobian T + ∂N/∂q, plus its
                     geometric stiffness in the tangent)
+    fast_assembly   True: element matrices with closed-form tangents scattered straight onto
+                    the fixed pattern of the reduced tangent (``fe_core.reduced_assembly``);
+                    False: the original path (complex-step tangents, COO → CSR per group,
+                    sparse Jᵀ K J), kept as the reference. Same residual to round-off (the
+                    force f bit for bit), same tangent to round-off
+                    (tests/fe_core/test_fast_assembly.py); ~4× faster per Newton iteration
+                    on the finger (bench/bench_newton_profile.py).
     """
     groups: Sequence[ElementGroup]
     T: sp.csr_matrix
@@ -86,6 +94,35 @@ class StaticProblem:
     accepted_contact_state: Any = field(default=None, repr=False)  # at the last commit
     n_displacement: int | None = None  # leading entries of T q that are nodal displacements
                                        # (3 per node; the rest e.g. element pressures)
+    fast_assembly: bool = True
+    _assembler: Any = field(default=None, repr=False, compare=False)
+    _assembler_key: Any = field(default=None, repr=False, compare=False)
+
+    def _extra_tangents(self) -> list:
+        """Fixed (n_q, n_q) matrices the fast path adds to every tangent (subclasses)."""
+        return []
+
+    def assembler(self):
+        """The ``ReducedAssembler`` of this problem's groups, contact nodes, T and rotations
+        (built on first use, rebuilt if one of them is replaced)."""
+        from .reduced_assembly import ReducedAssembler
+        c = self.contact
+        key = (id(self.T), tuple(id(g) for g in self.groups), id(self.rotations),
+               None if c is None else id(c.node_dofs), tuple(id(x) for x in self._extra_tangents()))
+        if self._assembler is None or self._assembler_key != key:
+            blocks = []
+            for g in self.groups:
+                if g.formulation == "mixed_up":
+                    blocks.append(np.concatenate(
+                        [g.dofs, g.pressure_dofs.reshape(len(g.dofs), -1)], axis=1))
+                else:
+                    blocks.append(g.dofs)
+            if c is not None:
+                blocks.append(np.asarray(c.node_dofs))
+            self._assembler = ReducedAssembler(self.T, blocks, self.rotations,
+                                               self._extra_tangents())
+            self._assembler_key = key
+        return self._assembler
 
     def correction_size(self, dq: np.ndarray) -> float:
         """Largest nodal displacement (m) of a correction dq of the unknowns (linear part T dq,
@@ -111,6 +148,47 @@ class StaticProblem:
         return (self.T.T @ (u - g)) / TtT
 
     def _forces(self, q, lf, need_tangent):
+        if self.fast_assembly:
+            return self._forces_fast(q, lf, need_tangent)
+        return self._forces_reference(q, lf, need_tangent)
+
+    def _forces_fast(self, q, lf, need_tangent):
+        """``_forces_reference`` on the fixed-pattern path (``fast_assembly``)."""
+        u = self.full(q, lf)
+        f = np.zeros(len(u))
+        K_loc = []
+        for grp in self.groups:                 # the same force sums as assemble_internal
+            r = local_response(grp, u, need_tangent)
+            f += r.force
+            K_loc.append(r.K_local)
+        scale = [np.linalg.norm(f)]
+        if self.f_external is not None:
+            fe = self.f_external(lf)
+            scale.append(np.linalg.norm(fe))
+            f = f - fe
+        if self.contact is not None:
+            c = self.contact
+            state, Kb = node_contact(c.X + u[c.node_dofs], c.areas, c.params, c.history)
+            fc = np.bincount(c.node_dofs.ravel(), weights=state.force.ravel(), minlength=len(u))
+            self.last_contact_state = state
+            scale.append(np.linalg.norm(fc))
+            f = f - fc
+            K_loc.append(Kb)
+        self.last_full_residual = f
+        asm = self.assembler()
+        Jc = asm.jacobian_coupled(q)
+        R = asm.reduce_vector(f, Jc)
+        if self.q_external is not None:
+            qe = self.q_external(lf)
+            scale.append(np.linalg.norm(qe))
+            R = R - qe
+        self._scale = float(max(scale))
+        if not need_tangent:
+            return R, None
+        G = None if self.rotations is None else self.rotations.geometric_stiffness(q, f)
+        return R, asm.tangent(K_loc, Jc, G)
+
+    def _forces_reference(self, q, lf, need_tangent):
         u = self.full(q, lf)
         _, f, K = assemble_internal(self.groups, u, need_tangent)
         scale = [np.linalg.norm(f)]     # includes the reactions on constrained DOFs

@@ -70,8 +70,12 @@ def make_linear_solver(backend: str = "auto", pressure_blocks: np.ndarray | None
     name = resolve_backend(backend)
     memo = {"fact": None, "n_factor": 0}
 
-    def factor(A):
-        sym = is_symmetric(A, 1e-10)
+    def factor(A, perm=None):
+        if perm is not None:   # fixed pattern (fe_core.reduced_assembly): Aᵀ's data is a gather
+            d = A.data - A.data[perm]
+            sym = d.size == 0 or np.abs(d).max() <= 1e-10 * np.abs(A.data).max()
+        else:
+            sym = is_symmetric(A, 1e-10)
         try:
             f = factorize(A, name, symmetric=sym if name == "pardiso" else None,
                           previous=memo["fact"], real_arithmetic=name == "pardiso")
@@ -83,6 +87,7 @@ def make_linear_solver(backend: str = "auto", pressure_blocks: np.ndarray | None
         return f
 
     def solve(K, b):
+        perm = getattr(K, "transpose_permutation", None)
         K = sp.csr_matrix(K)
         if pressure_blocks is not None and len(pressure_blocks):
             cond = _PressureCondensation(pressure_blocks, K.shape[0])
@@ -101,7 +106,7 @@ def make_linear_solver(backend: str = "auto", pressure_blocks: np.ndarray | None
                     return out
             f = _F
         else:
-            f = factor(K)
+            f = factor(K, perm)
         x = np.real(f.solve(b))
         # backward error ‖r‖ / (‖K‖‖x‖ + ‖b‖): before contact the finger hangs on the 0.01
         # N·m/rad joint springs, so a tiny moment gives a large rigid rotation x and the

@@ -252,10 +252,13 @@ class GripProblem(StaticProblem):
     K_lump: sp.csr_matrix | None = None
     moment_vector: np.ndarray | None = None  # (n_q,) the ratio r_j on the φ_j DOFs
 
+    def _extra_tangents(self) -> list:
+        return [] if self.K_lump is None else [self.K_lump]
+
     def _forces(self, q, lf, need_tangent):
         R, K = super()._forces(q, lf, need_tangent)
         R = R + self.K_lump @ q
-        if need_tangent:
+        if need_tangent and not self.fast_assembly:   # the fast path has it in its pattern
             K = (K + self.K_lump).tocsr()
         return R, K
 
@@ -300,7 +303,46 @@ class FlexionControl:
         Rz = np.concatenate([R - s * self.m, [self.r_sum * self.psi(lf) - self.m @ q]])
         if not need:
             return Rz, None
+        if getattr(K, "pattern_owner", None) is not None:   # fixed pattern
+            return Rz, self._bordered(K)
         return Rz, sp.bmat([[K, self._border], [self._border.T, None]], format="csr")
+
+    def _bordered(self, K):
+        """[[K, −m], [−mᵀ, 0]] on a fixed pattern (the same entries as the ``sp.bmat`` of the
+        reference path; the last diagonal entry is not stored): K's data is copied into
+        precomputed positions, the border written once per pattern."""
+        n = K.shape[0]
+        memo = getattr(self, "_border_memo", None)
+        if memo is None or memo[0] is not K.pattern_owner:
+            from ..reduced_assembly import transpose_permutation
+            idx = np.flatnonzero(self.m)
+            has = np.zeros(n + 1, dtype=np.int64)
+            has[idx] = 1
+            cnt = np.concatenate([np.diff(K.indptr), [idx.size]]) + has
+            indptr = np.concatenate([[0], np.cumsum(cnt)])
+            rows = np.repeat(np.arange(n), np.diff(K.indptr))
+            pos_old = np.arange(K.nnz) + (indptr[:-2] - K.indptr[:-1])[rows]
+            pos_col = indptr[idx + 1] - 1
+            pos_row = indptr[n] + np.arange(idx.size)
+            indices = np.empty(indptr[-1], dtype=np.int32)
+            indices[pos_old] = K.indices
+            indices[pos_col] = n
+            indices[pos_row] = idx
+            indptr = indptr.astype(np.int32)
+            perm = transpose_permutation(indptr, indices, n + 1)
+            memo = (K.pattern_owner, None, indptr, indices, pos_old, pos_col, pos_row, idx, perm)
+            self._border_memo = memo
+        _, _, indptr, indices, pos_old, pos_col, pos_row, idx, perm = memo
+        data = np.empty(indices.size)
+        data[pos_old] = K.data
+        data[pos_col] = -self.m[idx]
+        data[pos_row] = -self.m[idx]
+        Kz = sp.csr_matrix((data, indices, indptr), shape=(n + 1, n + 1))
+        Kz.has_sorted_indices = True
+        Kz.has_canonical_format = True
+        Kz.transpose_permutation = perm
+        Kz.pattern_owner = memo
+        return Kz
 
     def residual(self, z, lf):
         return self._f(z, lf, False)[0]
