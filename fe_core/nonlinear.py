@@ -189,10 +189,14 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
     c_last = None                      # largest nodal move of the last correction (m)
     within_prev = False                # the previous iterate met the force test
     ref = None
+    # The tangent is assembled only where a Newton correction is solved for (K None until
+    # then): an iterate that converges, or a trial point the line search or the inversion
+    # guard rejects, needs its residual only. Why: those were ~40 % of all tangents of a ramp
+    # (bench/bench_newton_profile.py); the iterates are the same bit for bit.
     try:
         scale = (float(problem.force_scale(u, load_factor)) if hasattr(problem, "force_scale")
                  else 0.0)
-        R, K = _eval(problem, u, load_factor)
+        R, K = _eval(problem, u, load_factor, need_tangent=False)
     except ElementInversionError as exc:
         rec["iterations"] = 0
         raise StepFailure(f"element inversion at the step start: {exc}", rec) from exc
@@ -251,6 +255,8 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         if it == opts.max_iter:
             break
         try:
+            if K is None:      # the same evaluation as the residual's, now with the tangent
+                K = _eval(problem, u, load_factor)[1]
             du = linear_solver(K, -R)
         except np.linalg.LinAlgError as exc:
             rec["iterations"] = it
@@ -264,7 +270,7 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         alpha = 1.0
         for _ in range(opts.max_backtracks + 1):
             try:
-                R_new, K_new = _eval(problem, u + alpha * du, load_factor)
+                R_new, K_new = _eval(problem, u + alpha * du, load_factor, need_tangent=False)
                 break
             except ElementInversionError as exc:
                 last_exc = exc
@@ -290,7 +296,7 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
 def _residual_line_search(problem, u, du, load_factor, r0, alpha, R_a, K_a, opts):
     """Backtracking on φ(α) = |R(u + α du)|² (``NewtonOptions.line_search``), starting from
     the trial α whose residual and tangent (R_a, K_a) are given. Returns (α, R, K) at the
-    accepted α (the tangent is assembled once, there)."""
+    accepted α (K None: newton_solve assembles the tangent there when it needs it)."""
     phi0 = r0 * r0
     trials = [(float(np.linalg.norm(R_a)), alpha, R_a, K_a)]
     for _ in range(opts.line_search_backtracks):
@@ -312,9 +318,10 @@ def _residual_line_search(problem, u, du, load_factor, r0, alpha, R_a, K_a, opts
         k = min(range(len(trials)), key=lambda i: trials[i][0])
     _, a, R_a, K_a = trials[k]
     # re-evaluated unless it was the last evaluation: the problem keeps per-evaluation state
-    # (the contact state of the iterate) that must be the accepted one's
-    if K_a is None or k != len(trials) - 1:
-        R_a, K_a = _eval(problem, u + a * du, load_factor)
+    # (the contact state of the iterate) that must be the accepted one's; the tangent is left
+    # to newton_solve, which assembles it when it solves for the next correction
+    if k != len(trials) - 1:
+        R_a, K_a = _eval(problem, u + a * du, load_factor, need_tangent=False)
     return a, R_a, K_a
 
 
