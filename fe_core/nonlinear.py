@@ -51,6 +51,11 @@ __all__ = ["NewtonOptions", "ConvergedState", "SolveResult", "PreloadDivergedErr
 
 log = logging.getLogger(__name__)
 
+#: newton_solve assembles the tangent only where it solves for a correction (see there);
+#: False restores the eager tangent at every evaluation, for bench/bench_newton_profile.py's
+#: before/after comparison only (the iterates are the same either way)
+LAZY_TANGENT = True
+
 
 @dataclass(frozen=True)
 class NewtonOptions:
@@ -196,7 +201,7 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
     try:
         scale = (float(problem.force_scale(u, load_factor)) if hasattr(problem, "force_scale")
                  else 0.0)
-        R, K = _eval(problem, u, load_factor, need_tangent=False)
+        R, K = _eval(problem, u, load_factor, need_tangent=not LAZY_TANGENT)
     except ElementInversionError as exc:
         rec["iterations"] = 0
         raise StepFailure(f"element inversion at the step start: {exc}", rec) from exc
@@ -270,7 +275,8 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
         alpha = 1.0
         for _ in range(opts.max_backtracks + 1):
             try:
-                R_new, K_new = _eval(problem, u + alpha * du, load_factor, need_tangent=False)
+                R_new, K_new = _eval(problem, u + alpha * du, load_factor,
+                                     need_tangent=not LAZY_TANGENT)
                 break
             except ElementInversionError as exc:
                 last_exc = exc
@@ -320,8 +326,8 @@ def _residual_line_search(problem, u, du, load_factor, r0, alpha, R_a, K_a, opts
     # re-evaluated unless it was the last evaluation: the problem keeps per-evaluation state
     # (the contact state of the iterate) that must be the accepted one's; the tangent is left
     # to newton_solve, which assembles it when it solves for the next correction
-    if k != len(trials) - 1:
-        R_a, K_a = _eval(problem, u + a * du, load_factor, need_tangent=False)
+    if k != len(trials) - 1 or (K_a is None and not LAZY_TANGENT):
+        R_a, K_a = _eval(problem, u + a * du, load_factor, need_tangent=not LAZY_TANGENT)
     return a, R_a, K_a
 
 
