@@ -28,11 +28,6 @@ import scipy.sparse.linalg as spla
 
 BACKENDS = ("auto", "pardiso", "pardiso-block", "superlu")
 
-#: real unsymmetric PARDISO factors use MKL's improved two-level algorithm (see
-#: ``_PardisoHandle``); False gives the classic one, for bench/bench_newton_profile.py's
-#: before/after comparison
-REAL_UNSYMMETRIC_TWO_LEVEL = True
-
 
 # ----------------------------------------------------------------------------------------------
 # Sparsity patterns
@@ -152,14 +147,6 @@ class _PardisoHandle:
         ip[17] = -1  # report nnz(L+U)
         ip[20] = 1  # Bunch–Kaufman pivoting (symmetric indefinite)
         ip[34] = 1  # zero-based indices: no index copies
-        # real unsymmetric (the static preload's tangent once a node slides): MKL's improved
-        # two-level factorisation for nonsymmetric matrices. Same ordering and factor size, same
-        # residuals; numeric factorisation of the default finger's tangent (71 626 unknowns,
-        # 64M factor entries) 5.6 → 2.9 s on the shared 2-core machine
-        # (bench/bench_newton_profile.py). The complex types keep the classic algorithm (the
-        # harmonic and ROM results were measured with it).
-        if mtype == 11 and REAL_UNSYMMETRIC_TWO_LEVEL:
-            ip[23] = 10
         self.n = 0
         self.indptr = None
         self.indices = None
