@@ -44,6 +44,27 @@ def constraint_map(ndof: int, fixed: Sequence[int] = (), ties: Sequence[Sequence
     return T, tie_cols
 
 
+_POOL: dict = {}
+
+
+def _group_responses(groups, u, need_tangent, threads):
+    """``local_response`` of every group, in group order; with ``threads`` > 1 the groups run
+    on a thread pool (largest first). An ElementInversionError is raised for the first
+    failing group in group order, as the sequential loop would."""
+    if threads <= 1 or len(groups) < 2:
+        return [local_response(g, u, need_tangent) for g in groups]
+    from concurrent.futures import ThreadPoolExecutor
+    ex = _POOL.get(threads)
+    if ex is None:
+        ex = _POOL[threads] = ThreadPoolExecutor(max_workers=threads,
+                                                 thread_name_prefix="fe-assembly")
+    order = sorted(range(len(groups)), key=lambda i: -groups[i].dofs.size)
+    from concurrent.futures import wait
+    futs = {i: ex.submit(local_response, groups[i], u, need_tangent) for i in order}
+    wait(list(futs.values()))               # all done before a failure is raised
+    return [futs[i].result() for i in range(len(groups))]   # re-raises the first failure
+
+
 @dataclass
 class CylinderContact:
     """Contact nodes of a body on the rigid cylinder, with their (mutable) history.
@@ -95,6 +116,11 @@ class StaticProblem:
     n_displacement: int | None = None  # leading entries of T q that are nodal displacements
                                        # (3 per node; the rest e.g. element pressures)
     fast_assembly: bool = True
+    assembly_threads: int = 1         # fast path: element groups on this many threads (numpy
+                                      # releases the GIL in its kernels; results summed in
+                                      # group order, so the same bits as one thread). 1 by
+                                      # default: on the shared 2-core machine (load 4-5) two
+                                      # threads gained nothing (default finger, 0.97 vs 0.96 s)
     _assembler: Any = field(default=None, repr=False, compare=False)
     _assembler_key: Any = field(default=None, repr=False, compare=False)
 
@@ -157,9 +183,8 @@ class StaticProblem:
         u = self.full(q, lf)
         f = np.zeros(len(u))
         K_loc = []
-        for grp in self.groups:                 # the same force sums as assemble_internal
-            r = local_response(grp, u, need_tangent)
-            f += r.force
+        for r in _group_responses(self.groups, u, need_tangent, self.assembly_threads):
+            f += r.force                        # the same force sums as assemble_internal
             K_loc.append(r.K_local)
         scale = [np.linalg.norm(f)]
         if self.f_external is not None:
