@@ -8,8 +8,7 @@ with sliding nodes, rotated end faces) it times each part of a Newton iteration 
 reference path (``StaticProblem.fast_assembly = False``: complex-step tangents, COO → CSR per
 group, sparse Jᵀ K J, ``is_symmetric``; eager tangents in ``newton_solve``) and on the fast path
 (closed-form tangents, fixed-pattern reduced assembly ``fe_core.reduced_assembly``, lazy
-tangents, PARDISO's two-level factorisation ``solvers.REAL_UNSYMMETRIC_TWO_LEVEL``; the
-reference uses the classic one), in the same process:
+tangents), in the same process:
 
 - element kernels per material group kind (Mooney–Rivlin u–p soft tissue, SVK bone/nail,
   neo-Hookean HCT), with the tangent; the P1disc pressure condensation
@@ -39,7 +38,7 @@ import scipy.sparse as sp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from fe_core import nonlinear, solvers  # noqa: E402
+from fe_core import nonlinear, solvers  # noqa: E402  (solvers: analysis counting)
 from fe_core.contact import contact_response, node_contact  # noqa: E402
 from fe_core.hyperelastic import assemble_internal, group_response, local_response  # noqa: E402
 from fe_core.mesh import MESH_PRESETS, cached_mesh  # noqa: E402
@@ -117,9 +116,7 @@ def parts(setup, state, repeat):
         rows["symmetry test"] = (t_old, t_new)
         sym = is_symmetric(K_new, 1e-10)
         kw = dict(symmetric=sym, real_arithmetic=True)
-        solvers.REAL_UNSYMMETRIC_TWO_LEVEL = False      # the reference: classic algorithm
         t12_old, f_old = best(lambda: factorize(K_old, "pardiso", **kw), 1)
-        solvers.REAL_UNSYMMETRIC_TWO_LEVEL = True
         t12_new, f_new = best(lambda: factorize(K_new, "pardiso", **kw), 1)
         rows["factorisation: analysis + numeric (phase 12)"] = (t12_old, t12_new)
         prev = {"old": f_old, "new": f_new}
@@ -138,10 +135,8 @@ def parts(setup, state, repeat):
         t_new, _ = best(lambda: prev["new"].solve(b), repeat)
         rows["back-substitution (phase 33, one)"] = (t_old, t_new)
         solver_old, solver_new = make_linear_solver("auto"), make_linear_solver("auto")
-        solvers.REAL_UNSYMMETRIC_TWO_LEVEL = False
         solver_old(K_old, b)                               # analysis
         t_old, _ = best(lambda: solver_old(K_old, b), repeat)
-        solvers.REAL_UNSYMMETRIC_TWO_LEVEL = True
         solver_new(K_new, b)
         t_new, _ = best(lambda: solver_new(K_new, b), repeat)
         rows["= linear solve (phase 22 + refined solves + checks)"] = (t_old, t_new)
@@ -161,9 +156,15 @@ def ramp(setup, state, dpsi):
     for fast in (False, True):
         prob.fast_assembly = fast
         nonlinear.LAZY_TANGENT = fast
-        solvers.REAL_UNSYMMETRIC_TWO_LEVEL = fast
         n_tan = [0]
+        n_analysis = [0]
         orig = type(prob)._forces
+        orig_init = solvers.PardisoFactorization.__init__
+
+        def counting_init(self, *a, _orig=orig_init, **kw):
+            _orig(self, *a, **kw)
+            n_analysis[0] += not self.reused_analysis
+        solvers.PardisoFactorization.__init__ = counting_init
 
         def counting(self, q, lf, need, _orig=orig):
             n_tan[0] += bool(need)
@@ -183,13 +184,13 @@ def ramp(setup, state, dpsi):
             res[fast] = dict(seconds=dt, iterations=run.stats["iterations"],
                              steps=run.stats["steps"], cutbacks=run.stats["cutbacks"],
                              tangents=n_tan[0], factorisations=run.solver.memo["n_factor"],
-                             grip=rec.grip)
+                             analyses=n_analysis[0], grip=rec.grip)
         finally:
             type(prob)._forces = orig
+            solvers.PardisoFactorization.__init__ = orig_init
             prob.fast_assembly = True
             nonlinear.LAZY_TANGENT = True
-            solvers.REAL_UNSYMMETRIC_TWO_LEVEL = True
-            prob.set_history(_initial_history(prob.contact))
+                prob.set_history(_initial_history(prob.contact))
     return res
 
 
@@ -228,10 +229,11 @@ def main(argv=None) -> int:
         res = ramp(setup, state, args.ramp)
         print(f"\nramp from the {args.grip:g} N state by {args.ramp:g} rad:")
         print(f"{'path':10s} {'iter':>5s} {'steps':>5s} {'cutb':>4s} {'tangents':>8s} "
-              f"{'factor':>6s} {'wall s':>7s} {'s/iter':>7s} {'grip N':>8s}")
+              f"{'factor':>6s} {'analyses':>8s} {'wall s':>7s} {'s/iter':>7s} {'grip N':>8s}")
         for fast, r in res.items():
             print(f"{'after' if fast else 'before':10s} {r['iterations']:5d} {r['steps']:5d} "
                   f"{r['cutbacks']:4d} {r['tangents']:8d} {r['factorisations']:6d} "
+                  f"{r['analyses']:8d} "
                   f"{r['seconds']:7.1f} {r['seconds'] / max(r['iterations'], 1):7.2f} "
                   f"{r['grip']:8.3f}")
     print(f"load average at end {os.getloadavg()[0]:.2f}")
