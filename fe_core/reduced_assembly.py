@@ -9,9 +9,10 @@ default finger that was ~0.6 s of sparse bookkeeping per tangent besides the ele
 (``bench/bench_newton_profile.py``). Here everything that does not depend on the state is done
 once:
 
-- every full DOF is *plain* (its row of J is one entry 1.0 that the rotations never touch: the
-  free FE DOFs and the element pressures) or *coupled* (an end-face DOF, its row of J dense in
-  the few joint coordinates ``jcols``) or *empty* (no unknown);
+- every full DOF is *plain* (its row of J is one entry 1.0 that the rotations never touch and
+  no other DOF shares: the free FE DOFs and the element pressures) or *coupled* (an end-face
+  DOF, its row of J dense in the few joint coordinates ``jcols``; also tied DOFs) or *empty*
+  (no unknown: a prescribed DOF);
 - each local entry (a, b) of each element/contact block with both DOFs plain lands in one
   entry of K_q: its position in K_q's CSR data is precomputed, and K_q.data is one
   ``np.bincount`` over all local entries (entries of other kinds go to a dummy slot);
@@ -98,10 +99,12 @@ class ReducedAssembler:
             face[dofs] = True
         plain = (cnt == 1) & ~face
         plain &= T.data[first] == 1.0
+        # a tie (several DOFs on one unknown, ``constraint_map``) is reduced like a coupled row
+        col_of = np.where(plain, T.indices[first], -1)
+        shared = np.bincount(col_of[plain], minlength=n_q) > 1
+        plain &= ~shared[np.maximum(col_of, 0)]
         qcol = np.full(n_full, -1, dtype=np.int64)
         qcol[plain] = T.indices[first[plain]]
-        if np.unique(qcol[plain]).size != int(plain.sum()):
-            raise ValueError("two plain DOFs share an unknown (a tie): not supported")
         coupled = ~plain & ((cnt > 0) | face)
         crow = np.flatnonzero(coupled)
         cidx = np.full(n_full, -1, dtype=np.int64)
