@@ -533,8 +533,27 @@ def local_response(group: ElementGroup, u: np.ndarray, need_tangent: bool = True
         if need_tangent:
             Kl = _stiffness(group, mr_tangent_closed(F, mat), w)
         return LocalResponse(_scatter_vec(group.dofs, floc, ndof), group.dofs, Kl, min_J)
-    raise NotImplementedError(f"local_response: formulation {group.formulation!r} (use "
-                              "group_response)")
+    # mean dilatation (group_response's last branch, with the closed-form isochoric tangent)
+    V = w.sum(axis=1)
+    theta = np.sum(w * J, axis=1) / V
+    if not np.all(theta > 0):
+        raise ElementInversionError(f"group {group.name!r}: element volume ratio θ ≤ 0")
+    Up, Upp = vol_dU(theta, mat), vol_d2U(theta, mat)
+    cof = cof3(F)
+    c = np.einsum("eqiJ,eqaJ->eqai", cof, group.grad, optimize=True)
+    g = np.einsum("eq,eqai->eai", w, c)
+    P_iso = mr_iso_stress(F, mat)
+    floc = (np.einsum("eq,eqiJ,eqaJ->eai", w, P_iso, group.grad, optimize=True)
+            + Up[:, None, None] * g)
+    if need_tangent:
+        Kiso_loc = _stiffness(group, mr_iso_tangent_closed(F, mat), w)
+        gf = g.reshape(E, n)
+        wJ = w / J
+        H = (np.einsum("eq,eqai,eqbk->eaibk", wJ, c, c, optimize=True)
+             - np.einsum("eq,eqbi,eqak->eaibk", wJ, c, c, optimize=True)).reshape(E, n, n)
+        Kl = Kiso_loc + ((Upp / V)[:, None, None] * gf[:, :, None] * gf[:, None, :]
+                         + Up[:, None, None] * H)
+    return LocalResponse(_scatter_vec(group.dofs, floc, ndof), group.dofs, Kl, min_J)
 
 
 def assemble_internal(groups: Sequence[ElementGroup], u: np.ndarray, need_tangent: bool = True
