@@ -178,6 +178,14 @@ def _eval(problem, u, lf, need_tangent=True):
     return R, (problem.tangent(u, lf) if need_tangent else None)
 
 
+def _tangent(problem, u, lf):
+    """The tangent at u: one residual_and_tangent pass if the problem has it (its residual
+    is the one already evaluated there, recomputed), else ``problem.tangent`` alone."""
+    if hasattr(problem, "residual_and_tangent"):
+        return problem.residual_and_tangent(u, lf)[1]
+    return problem.tangent(u, lf)
+
+
 def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOptions = NewtonOptions(),
                  linear_solver: Callable = spsolve_checked, record: dict | None = None
                  ) -> tuple[np.ndarray, dict]:
@@ -261,7 +269,7 @@ def newton_solve(problem, u0: np.ndarray, load_factor: float, opts: NewtonOption
             break
         try:
             if K is None:      # the same evaluation as the residual's, now with the tangent
-                K = _eval(problem, u, load_factor)[1]
+                K = _tangent(problem, u, load_factor)
             du = linear_solver(K, -R)
         except np.linalg.LinAlgError as exc:
             rec["iterations"] = it
