@@ -101,8 +101,8 @@ class StaticProblem:
                     False: the original path (complex-step tangents, COO → CSR per group,
                     sparse Jᵀ K J), kept as the reference. Same residual to round-off (the
                     force f bit for bit), same tangent to round-off
-                    (tests/fe_core/test_fast_assembly.py); ~4× faster per Newton iteration
-                    on the finger (bench/bench_newton_profile.py).
+                    (tests/fe_core/test_fast_assembly.py); residual + tangent of the default
+                    finger 2.0 → 0.6 s (bench/bench_newton_profile.py).
     """
     groups: Sequence[ElementGroup]
     T: sp.csr_matrix

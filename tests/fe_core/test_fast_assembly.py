@@ -186,3 +186,40 @@ def test_newton_assembles_one_tangent_per_correction(grip):
     # the same iterates up to round-off: measured 1.6e-15 apart after 8 iterations (z in m and
     # N·m); 1e-10 would still flag any change of the Newton path itself
     assert np.abs(res[True][0] - res[False][0]).max() <= 1e-10
+
+
+@pytest.mark.parametrize("formulation", ["mixed_up", "mean_dilatation", "displacement", "svk"])
+def test_fast_path_on_a_tied_block(formulation):
+    """A P2 block: base clamped (empty rows of T), the top face's y-DOFs tied to one unknown
+    (a rigid platen: a column shared by many DOFs, reduced like a coupled row), each
+    formulation the element groups know, at a deformed state. Residual to 1e-12 of the force
+    scale and tangent to 1e-13 of max|K| of the reference (the same sums in another order)."""
+    from skfem import Basis, ElementTetP2, MeshTet
+    from fe_core.hyperelastic import element_group, n_unknowns
+    from fe_core.static_problem import StaticProblem, constraint_map
+    soft = MooneyRivlin(C10_Pa=1704.0, C01_Pa=100.0, C11_Pa=8160.0, D1_per_Pa=1e-9,
+                        D2_per_Pa=1e-9, density_kg_m3=2000.0)
+    h = 4e-3
+    m = MeshTet.init_tensor(*(np.linspace(0, h, 3),) * 3)
+    b = Basis(m, ElementTetP2(), intorder=2)
+    if formulation == "svk":
+        grp = element_group(b, LinearElastic(E_Pa=1e6, nu=0.3, density_kg_m3=1e3))
+    else:
+        grp = element_group(b, soft, formulation=formulation)
+    n = n_unknowns(b, [grp])
+    x = b.doflocs
+    bot, top = np.where(np.isclose(x[1], 0))[0], np.where(np.isclose(x[1], h))[0]
+    T, _ = constraint_map(n, (3 * bot[:, None] + np.arange(3)).ravel(), ties=[3 * top + 1])
+    prob = StaticProblem([grp], T)
+    rng = np.random.default_rng(11)
+    q = 2e-5 * rng.standard_normal(T.shape[1])
+    if grp.pressure_dofs is not None:          # pressures of a few hundred Pa, as p̂ = p/κ
+        q[-len(grp.pressure_dofs):] = 300.0 / grp.pressure_scale
+    out = {}
+    for fast in (False, True):
+        prob.fast_assembly = fast
+        R, K = prob.residual_and_tangent(q, 1.0)
+        out[fast] = (R, sp.csr_matrix(K), prob._scale)
+    (Rr, Kr, sr), (Rf, Kf, _) = out[False], out[True]
+    assert np.abs(Rf - Rr).max() <= 1e-12 * sr
+    assert abs(Kf - Kr).max() <= 1e-13 * abs(Kr).max()
