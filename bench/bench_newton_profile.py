@@ -190,7 +190,7 @@ def ramp(setup, state, dpsi):
             solvers.PardisoFactorization.__init__ = orig_init
             prob.fast_assembly = True
             nonlinear.LAZY_TANGENT = True
-                prob.set_history(_initial_history(prob.contact))
+            prob.set_history(_initial_history(prob.contact))
     return res
 
 
