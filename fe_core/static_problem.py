@@ -15,7 +15,8 @@ import scipy.sparse as sp
 from .contact import (ContactHistory, PenaltyFrictionContactParams, augment_multipliers,
                       contact_response, initial_history, max_penetration, node_contact,
                       update_history)
-from .hyperelastic import ElementGroup, assemble_internal, local_response
+from .element_local import local_response
+from .hyperelastic import ElementGroup, assemble_internal
 
 __all__ = ["constraint_map", "CylinderContact", "StaticProblem"]
 
