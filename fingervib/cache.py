@@ -189,6 +189,19 @@ def _lock_is_stale(path: Path) -> bool:
     return age > LOCK_STALE_S   # another host's holder: only its heartbeat tells
 
 
+def _refuse_bootstrap_wait(path: Path) -> None:
+    """A spawned worker re-runs its parent's ``__main__`` before it starts working; in a script
+    without an ``if __name__ == "__main__":`` guard that reaches the parent's own lock, and
+    waiting for it would hang both processes for good (measured: a script calling mesh_stage at
+    top level sat in a futex wait for 10 minutes). Refuse it in one line instead."""
+    import multiprocessing
+    if getattr(multiprocessing.current_process(), "_inheriting", False):
+        raise RuntimeError(
+            f"a fingervib worker process re-ran the top level of the calling script and asked "
+            f"for {path.name}, which its parent holds: put the script's calls under "
+            f"'if __name__ == \"__main__\":' (worker processes are spawned)")
+
+
 class KeyLock:
     """``with KeyLock(path): ...`` holds ``path`` (created O_EXCL) for the block, waiting while
     another live process holds it. Use it around "look in the cache, else compute and store":
@@ -225,6 +238,7 @@ class KeyLock:
         import time
         self.path.parent.mkdir(parents=True, exist_ok=True)
         while not self._try_create():
+            _refuse_bootstrap_wait(self.path)
             if not self.waited and self.on_wait is not None:
                 self.on_wait(self.path)
             self.waited = True

@@ -94,3 +94,19 @@ def test_a_killed_runs_temporaries_stay_in_the_cache_and_the_next_run_removes_th
         assert sorted(x.name for x in (cache / "tmp").iterdir()) == sorted(
             [d.name, live.name, other.name])
     assert tempfile.gettempdir() == before and not d.exists()
+
+
+def test_a_script_without_a_main_guard_fails_instead_of_hanging(tmp_path):
+    """A spawned worker re-runs an unguarded script's top level and asks for the mesh lock
+    its parent holds: both processes hung for good (a futex wait, measured 10 min); now the
+    worker says what to do and the parent fails, within the timeout."""
+    import subprocess
+    import sys
+    script = tmp_path / "unguarded.py"
+    script.write_text("from fingervib.config import config_from_dict\n"
+                      "from fingervib.stages import mesh as st_mesh\n"
+                      f"st_mesh.mesh_stage(config_from_dict({{}}), 'coarse', {str(tmp_path / 'c')!r})\n")
+    r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True,
+                       timeout=180, cwd=tmp_path)
+    assert r.returncode != 0
+    assert "if __name__ == \"__main__\":" in r.stderr and "its parent holds" in r.stderr
