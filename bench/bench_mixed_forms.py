@@ -11,6 +11,24 @@ Rayleigh β on the whole long-term stiffness), every DOF of the DIP end face dri
 displacement in y (dorsal, normal to the handle), |u| at the dorsal point at 1 kHz. DOLFINx
 gave P2–P0 0.34, P2–P1disc 1.51, full integration 1.43; ``fe_core.assembly`` reproduces
 them (0.3377 / 1.5140 / 1.4280, this script's ``assembly`` rows).
+
+Measured 2026-12-18 (load avg 4–5; distal segment 1691 / 6102 / 9857 tets on the coarse /
+default / fine presets). |u| dorsal (m per m of drive); u + p unknowns; "p jump": RMS jump of
+the element-mean pressure across shared faces / RMS pressure (a checkerboard stays O(1));
+"div/dev": RMS div u / RMS |dev ε| in the soft tissue at degree-4 points (dilatation left
+free by the pressure space), coarse / default:
+
+    pair          coarse u+p  |u|     default u+p  |u|     fine u+p     |u|     p jump c/d/f      div/dev c/d
+    P2-P0           7944      0.3377   27750       0.3368   44484       0.3369   1.19/1.24/0.95    0.34/0.30
+    P2-P1disc       7944      1.5140   27750       0.8043   44484       0.6268   1.65/1.67/1.67    9e-4/8e-4
+    P2-full         7944      1.4280   27750       0.8344   44484       0.6528   -                 1e-3/8e-4
+    P2+-P1disc     23715      0.3468   84309       0.3416  135723       0.3420   0.54/0.45/0.42    0.12/0.10
+    P2-P1        7944+358     0.3364  27750+1058   0.3326  44484+1711   0.3333   0.43/0.33/0.31    0.25/0.23
+
+Inf–sup (``--inf-sup 1 2 3 4``; unit cube clamped on x = 0, β_h = smallest singular value
+of the discrete divergence in the H¹/L² norms), n = 1…4 (5, 6 where run):
+P2-P0 0.665 0.312 0.230 0.185 0.153 0.130 (∝ h); P2-P1disc 0 (kernel modes from n = 1);
+P2+-P1disc 0.469 0.370 0.349 0.342 0.338; P2-P1 0.604 0.565 0.562 0.562 0.561 0.561.
 """
 from __future__ import annotations
 

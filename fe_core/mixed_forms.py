@@ -7,21 +7,28 @@ changed, the candidates are compared here in the linear, undeformed setting of t
 independent check (coarse distal segment, 1 kHz, |u| at the dorsal point,
 shared/notes/measured-facts.md), where each is a few scikit-fem forms.
 
-Pairs (displacement space / pressure space), ``PAIRS``:
+Pairs (displacement space / pressure space), ``PAIRS``, and what was measured
+(``bench/bench_mixed_forms.py``, ``tests/fe_core/test_mixed_forms.py``):
 
 ``"P2-P0"``       P2 / element constant. Today's mean dilatation (``fe_core.assembly``
-                  ``volumetric='mean'``). Inf–sup stable, but the dilatation inside an element
-                  is free (issue 20: inverted interiors under the grip).
-``"P2-P1disc"``   P2 / linear, discontinuous. Not inf–sup stable on tetrahedra: 4 pressure
-                  constraints per element against ~1.5 net P2 nodes per element; locks like
-                  full integration (DOLFINx 1.51 vs 1.43 at the dorsal point).
+                  ``volumetric='mean'``). No kernel modes, but the discrete inf–sup constant
+                  falls like h on 3-D meshes (unit cube clamped on one face: β_h = 0.67,
+                  0.31, 0.23, 0.18, 0.15, 0.13 for n = 1…6; unstructured gmsh cubes alike),
+                  so it is not uniformly stable in 3-D, contrary to ``fe_core.hyperelastic``'s
+                  docstring; its element pressure jumps by O(1) between neighbours on the
+                  finger. The dilatation inside an element is free (issue 20).
+``"P2-P1disc"``   P2 / linear, discontinuous. On affine tetrahedra div u of a P2 field is
+                  linear and discontinuous, so the projection is the identity: this *is* the
+                  displacement formulation (full integration of the soft tissue), kernel
+                  modes and all; it locks (1.51 vs P2–P0's 0.34 on the coarse segment).
 ``"P2+-P1disc"``  P2 enriched with the four cubic face bubbles and the quartic cell bubble
                   (scikit-fem ``ElementTetCCR``, 15 nodes) / linear discontinuous: the 3-D
-                  Crouzeix–Raviart element, inf–sup stable, pressure still element-local.
-``"P2-P1"``       Taylor–Hood: P2 / continuous P1 over the soft-tissue elements. Inf–sup
-                  stable; the pressure is a global field (saddle-point system).
+                  Crouzeix–Raviart element. β_h ≈ 0.34 (structured), ≈ 0.24 (unstructured) as
+                  h → 0; pressure element-local (condensable); 3× the displacement DOFs.
+``"P2-P1"``       Taylor–Hood: P2 / continuous P1 over the soft-tissue elements. β_h ≈ 0.56;
+                  the pressure is a global field (saddle-point system, +4 % unknowns).
 ``"P2-full"``     P2, volumetric term integrated exactly (no pressure space; the locking
-                  reference).
+                  reference; equal to P2-P1disc in the soft tissue).
 
 Volumetric energy with a pressure space Q_h (p = K Π_Q div u, Π_Q the L² projection)::
 
