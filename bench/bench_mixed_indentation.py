@@ -14,6 +14,24 @@ The pairs run through ``fe_core.hyperelastic`` unchanged (its u–p perturbed-La
 ``ElementTetCCR`` basis with ``pressure_order=1`` (the vector DOF convention 3·dof + component
 holds for CCR, checked); Taylor–Hood is the P1disc group with its four pressures per element
 mapped onto the element's vertices (shared, so the pressure is continuous and global).
+
+Measured 2026-12-18 (load avg 4–5), 30 % indentation (every run converged, no cutbacks):
+
+    pair         tets  unknowns  det F min   max   |J-1| rms  p99   elements with |J-1| > 0.2
+    P2-P0         648     4197     0.280    2.756    0.147   0.483    386 (60 %)
+    P2-P1         648     3745     0.335    1.797    0.101   0.406    136 (21 %)
+    P2+-P1disc    648    12405     0.369    1.496    0.058   0.254     60  (9 %)
+    P2-P0        1536     9339     0.359    1.920    0.105   0.379    612 (40 %)
+    P2-P1        1536     8208     0.354    2.023    0.105   0.455    280 (18 %)
+    P2+-P1disc   1536    28539     0.574    1.287    0.033   0.129     30  (2 %)
+    P2-P0        3000    17553     0.252    3.193    0.101   0.366    828 (28 %)
+    P2-P1        3000    15279     0.217    2.032    0.067   0.281    230  (8 %)
+
+(15 %: P2-P0 / P2-P1 / P2+-P1disc at 1536 tets: rms 0.053 / 0.045 / 0.015.) Time: P2+-P1disc
+151 s and 690 s against P2-P0's 23 s and 46 s (15-point rule, 15-node elements, the pressure
+not condensed before the factorisation in this StaticProblem path). The minimum sits at the
+punch edge, a true singularity, so it is mesh-dependent for every pair; the RMS, p99 and
+the element count are the better measures.
 """
 from __future__ import annotations
 
