@@ -10,8 +10,12 @@ Element formulation (why and what)
 Read as MPa⁻¹, Table 1's D1 = 0.001 gives K = 2/D1 = 2 GPa against μ ≈ 3.4 kPa: K/μ ≈ 6·10⁵,
 nearly incompressible. Pure-displacement tetrahedra lock under that constraint (one volume
 constraint per quadrature point). This module uses **P2 tetrahedra with an element-constant
-pressure / dilatation** (three-field Hu–Washizu with p, θ constant per element; P2–P0 satisfies
-the inf–sup condition on tetrahedra, so it does not lock). Two equivalent ways to solve it:
+pressure / dilatation** (three-field Hu–Washizu with p, θ constant per element). P2–P0 does
+not lock here, but it is not uniformly inf–sup stable in 3-D: its discrete inf–sup constant
+falls like h (0.67 → 0.13 on structured unit cubes n = 1…6, 0.28 → 0.16 on gmsh cubes) and
+its element pressure jumps by O(1) between neighbours on the finger; the 3-D Crouzeix–Raviart
+pair (P2 + face and cell bubbles, P1disc pressure) holds at ~0.34 (``fe_core.mixed_forms``,
+``bench/bench_mixed_forms.py --inf-sup``; issue 20). Two equivalent ways to solve it:
 
 ``formulation="mean_dilatation"`` — p and θ eliminated exactly. Because eq. 1 is split into an
 isochoric part (a function of F̄ = J^(-1/3) F, unchanged by F-bar-type modifications) and U(J),
@@ -41,10 +45,12 @@ not only its mean. Why: P2–P0 leaves every zero-mean variation of J inside an 
 bulk energy, and under the grip's ~100 kPa pressure the initial-stress term drives exactly such
 modes (det F far from 1 inside soft elements whose mean J is 1:
 ``fe_core.preload.element_jacobian_range``, ``bench/diagnose_preload_modes.py``). The price:
-P2–P1disc is as stiff as plain P2 on a coarse mesh (not locking, but first-order convergent;
-the cantilever below, tests/fe_core/test_hyperelastic.py), so on the finger it is an option
-(``[grip] soft_tissue_pressure``), not the default: it grips harder at the same flexion and its
-ramp is slower (``bench/bench_preload.py --soft-tissue-pressure linear``).
+on P2 tetrahedra div u is already linear and discontinuous, so (linearised) the P1disc
+projection changes nothing and P2–P1disc *is* plain P2, which locks: cantilever 0.8707 for
+both to 1e-6 (``tests/fe_core/test_mixed_forms.py``); on the distal segment at 1 kHz |u| 1.51
+on coarse against full integration's 1.43 and P2–P0's 0.34, and still 2–4.5× off and moving
+20–40 % per refinement on the finer presets (``bench/bench_mixed_forms.py``). It is kept as an
+option (``[grip] soft_tissue_pressure``), not the default; a stable replacement is issue 20.
 
 The pressure is p = U'(θ) (Pa, positive in tension). On P1 the element-constant pressure is
 plain P1 (J is element-constant) and locks: a K/μ = 10⁵ cantilever reaches 1.6 % of the
