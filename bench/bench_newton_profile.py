@@ -30,18 +30,16 @@ import glob
 import os
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from fe_core import nonlinear, solvers  # noqa: E402  (solvers: analysis counting)
 from fe_core.contact import contact_response, node_contact  # noqa: E402
 from fe_core.element_local import local_response  # noqa: E402
-from fe_core.hyperelastic import assemble_internal, group_response  # noqa: E402
+from fe_core.hyperelastic import group_response  # noqa: E402
 from fe_core.mesh import MESH_PRESETS, cached_mesh  # noqa: E402
 from fe_core.preload import PreloadState  # noqa: E402
 from fe_core.preload.linear_solver import make_linear_solver  # noqa: E402

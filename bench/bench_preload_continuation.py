@@ -37,7 +37,7 @@ def scaled_materials(materials: dict, factor: float) -> dict:
 
 
 def main(argv=None) -> int:
-    from fe_core.preload import PreloadParams, build_preload, preload_to_grips
+    from fe_core.preload import build_preload, preload_to_grips
     from fe_core.preload import continue_preload
     from fingervib.cache import StageCache
     from fingervib.config import config_from_dict

@@ -142,7 +142,7 @@ class ReducedAssembler:
     def _build_pattern(self):
         """The fixed pattern of K_q and every local entry's destination (once, at the first
         tangent: a residual-only use needs none of it)."""
-        qcol, cidx, jcols, jidx = self.qcol, self.cidx, self.jcols, self.jidx
+        qcol, cidx, jcols = self.qcol, self.cidx, self.jcols
         n_q, n_c, n_j, Js = self.n_q, self.crow.size, self.jcols.size, self._Js
         block_dofs, extras = self._block_dofs, self._extras_in
         # classify every local entry of every block
