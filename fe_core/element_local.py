@@ -8,11 +8,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .constitutive import (cof3, complex_step_tangent, det3, mr_iso_stress,
+from .constitutive import (cof3, complex_step_tangent, mr_iso_stress,
                            mr_iso_tangent_closed, mr_stress, mr_tangent_closed,
                            small_strain_stress, svk_stress, svk_tangent, vol_d2U, vol_dU)
 from .hyperelastic import (ElementGroup, ElementInversionError, _mixed_local, _scatter_vec,
-                           _stiffness, deformation_gradient)
+                           _stiffness, checked_deformation)
 from .materials import LinearElastic
 
 
@@ -36,13 +36,7 @@ def local_response(group: ElementGroup, u: np.ndarray, need_tangent: bool = True
     matrices equal to ``group_response``'s to round-off (tests/fe_core/test_fast_assembly.py).
     No energy. Raises ElementInversionError as ``group_response`` does."""
     ndof = len(u)
-    F = deformation_gradient(group, u)
-    J = det3(F)
-    min_J = float(J.min()) if J.size else 1.0
-    if not np.all(J > 0) or not np.all(np.isfinite(J)):
-        raise ElementInversionError(
-            f"group {group.name!r}: {int(np.sum(~(J > 0)))} quadrature points with det F ≤ 0 "
-            f"(min {min_J:.3g})")
+    F, J, min_J = checked_deformation(group, u)
     w = group.weights
     mat = group.material
     E, n = group.dofs.shape

@@ -262,6 +262,19 @@ def _stiffness(group, A, w):
     return K.reshape(E, n, n)
 
 
+def checked_deformation(group: ElementGroup, u: np.ndarray):
+    """(F, det F, min det F) at the group's quadrature points; ElementInversionError if det F
+    ≤ 0 (or not finite) anywhere."""
+    F = deformation_gradient(group, u)
+    J = det3(F)
+    min_J = float(J.min()) if J.size else 1.0
+    if not np.all(J > 0) or not np.all(np.isfinite(J)):
+        raise ElementInversionError(
+            f"group {group.name!r}: {int(np.sum(~(J > 0)))} quadrature points with det F ≤ 0 "
+            f"(min {min_J:.3g})")
+    return F, J, min_J
+
+
 def group_response(group: ElementGroup, u: np.ndarray, need_tangent: bool = True,
                    split: bool = False) -> GroupResponse:
     """Energy, internal force f = ∂Π/∂u and tangent K = ∂²Π/∂u² of one group at displacement u.
@@ -272,13 +285,7 @@ def group_response(group: ElementGroup, u: np.ndarray, need_tangent: bool = True
     Raises ElementInversionError if det F ≤ 0 at a quadrature point (or θ_e ≤ 0).
     """
     ndof = len(u)
-    F = deformation_gradient(group, u)
-    J = det3(F)
-    min_J = float(J.min()) if J.size else 1.0
-    if not np.all(J > 0) or not np.all(np.isfinite(J)):
-        raise ElementInversionError(
-            f"group {group.name!r}: {int(np.sum(~(J > 0)))} quadrature points with det F ≤ 0 "
-            f"(min {min_J:.3g})")
+    F, J, min_J = checked_deformation(group, u)
     w = group.weights
     mat = group.material
     E, n = group.dofs.shape
