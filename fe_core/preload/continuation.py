@@ -35,20 +35,14 @@ log = logging.getLogger(__name__)
 
 def _record_from_state(setup: PreloadSetup, state: PreloadState) -> _Record:
     """The stored state as a converged record of ``setup`` (its ψ under setup's moment ratio)."""
-    prob = setup.problem
     q = np.asarray(state.q, dtype=float)
     if q.shape != (setup.T.shape[1],):
         raise ValueError(f"the stored state has {q.size} unknowns, the setup "
                          f"{setup.T.shape[1]}: continuation needs the same mesh and joints")
     hist = ContactHistory(np.array(state.contact_multipliers_N, dtype=float),
                           np.array(state.contact_stick_points_m, dtype=float))
-    prob.set_history(hist)
-    m = np.asarray(prob.moment_vector, dtype=float)
-    cstate = prob.contact_state(q, 1.0)
-    fN = (cstate.normal_force[:, None] * cstate.normal).sum(axis=0)
-    return _Record(float(m @ q / m.sum()), float(state.moment_scale_Nm),
-                   float(np.linalg.norm(fN)), np.concatenate([q, [state.moment_scale_Nm]]),
-                   hist, cstate)
+    s = float(state.moment_scale_Nm)
+    return _carry(setup, _Record(0.0, s, 0.0, np.concatenate([q, [s]]), hist, None))
 
 
 def _carry(setup: PreloadSetup, rec: _Record) -> _Record:
