@@ -13,7 +13,6 @@ fails is reported and the caller ramps as usual.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 from pathlib import Path
 
@@ -122,38 +121,31 @@ def candidates(config: Config, mesh, preset: str, grip_N: float, cache) -> list:
 def continued_state(config: Config, mesh, preset: str, grip_N: float, cache):
     """The state at ``grip_N`` continued from the nearest candidate, or None (no candidate, or
     the continuation failed: said in one line). The caller stores it."""
-    from fe_core.preload import (GripPreloadError, PreloadParams, PreloadState,
-                                 continue_preload, equilibrium_check)
-    from fingervib.stages.preload_inputs import preload_setup
-    for d, path, inputs in candidates(config, mesh, preset, grip_N, cache)[:1]:
-        try:
-            start = PreloadState.load(path)
-            base = preload_setup(interpolate(config, inputs, 0.0), mesh)
-            chk = equilibrium_check(base, start)
-        except Exception as exc:
-            log(f"preload {grip_label(grip_N)} N: cannot continue from {path.name} ({exc})")
-            return None
-        if not (chk["residual_N"] <= max(chk["tolerance_N"], 1.5 * _recorded(path))
-                and abs(chk["grip_force_N"] / grip_N - 1) <= PreloadParams().grip_rtol):
-            log(f"preload {grip_label(grip_N)} N: {path.name} is not an equilibrium of the "
-                f"installed code (residual {chk['residual_N']:.3g} N); not continuing from it")
-            return None
-        log(f"preload {grip_label(grip_N)} N ({preset}): continuing from {path.name} "
-            f"(summed relative change of the inputs {d:.3g}) ...")
-        try:
-            state = continue_preload(
-                lambda lam: base if lam == 0.0 else preload_setup(
-                    interpolate(config, inputs, lam), mesh), start, grip_N)
-        except GripPreloadError as exc:
-            log(f"preload {grip_label(grip_N)} N: continuation failed ({exc}); ramping instead")
-            return None
-        return state, {"source": "continued", "from": path.name, "input_distance": d}
-    return None
-
-
-def _recorded(path: Path) -> float:
-    from fingervib.stages.shipped import source_path
+    from fe_core.preload import GripPreloadError, PreloadState, continue_preload, equilibrium_check
+    from fingervib.stages.preload_inputs import equilibrium_accepted, preload_setup
+    from fingervib.stages.shipped import read_preload_source
+    found = candidates(config, mesh, preset, grip_N, cache)
+    if not found:
+        return None
+    d, path, inputs = found[0]
     try:
-        return float(json.loads(source_path(path).read_text()).get("computed_residual_N", 0.0))
-    except (OSError, ValueError):
-        return 0.0
+        start = PreloadState.load(path)
+        base = preload_setup(interpolate(config, inputs, 0.0), mesh)
+        chk = equilibrium_check(base, start)
+    except Exception as exc:
+        log(f"preload {grip_label(grip_N)} N: cannot continue from {path.name} ({exc})")
+        return None
+    if not equilibrium_accepted(chk, read_preload_source(path), grip_N)[0]:
+        log(f"preload {grip_label(grip_N)} N: {path.name} is not an equilibrium of the "
+            f"installed code (residual {chk['residual_N']:.3g} N); not continuing from it")
+        return None
+    log(f"preload {grip_label(grip_N)} N ({preset}): continuing from {path.name} "
+        f"(summed relative change of the inputs {d:.3g}) ...")
+    try:
+        state = continue_preload(
+            lambda lam: base if lam == 0.0 else preload_setup(
+                interpolate(config, inputs, lam), mesh), start, grip_N)
+    except GripPreloadError as exc:
+        log(f"preload {grip_label(grip_N)} N: continuation failed ({exc}); ramping instead")
+        return None
+    return state, {"source": "continued", "from": path.name, "input_distance": d}

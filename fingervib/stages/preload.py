@@ -17,8 +17,8 @@ from fingervib.errors import CacheCorruptError
 from fingervib.config import Config
 from fingervib.labels import grip_label
 from fingervib.progress import log
-from fingervib.stages.preload_inputs import (preload_inputs, preload_path, preload_setup,
-                                             record_inputs)
+from fingervib.stages.preload_inputs import (equilibrium_accepted, preload_inputs,
+                                             preload_path, preload_setup, record_inputs)
 from fingervib.stages.shipped import (read_preload_source, serve_shipped_preload,
                                       shipped_preload_path, source_path)
 
@@ -168,16 +168,14 @@ def checked_cached_preload(config: Config, mesh, grip_N: float, path: Path):
     state = load_preload(path)
     if ident in _checked_this_process:
         return state
-    from fe_core.preload import PreloadParams, equilibrium_check
+    from fe_core.preload import equilibrium_check
     try:
         chk = equilibrium_check(preload_setup(config, mesh), state)
     except ValueError as exc:    # another mesh, contact model or number of unknowns
         return _refuse(path, grip_N, str(exc))
     source = read_preload_source(path)
-    accepted = max(chk["tolerance_N"], source.get("computed_residual_N", 0.0) * RESIDUAL_SLACK)
-    rtol = PreloadParams().grip_rtol
-    grip_ok = abs(chk["grip_force_N"] / float(grip_N) - 1.0) <= rtol
-    if not (chk["residual_N"] <= accepted and grip_ok):
+    ok, accepted, rtol = equilibrium_accepted(chk, source, grip_N)
+    if not ok:
         return _refuse(path, grip_N, f"not an equilibrium of the installed code (residual "
                        f"{chk['residual_N']:.3g} N, accepted ≤ {accepted:.3g} N; grip "
                        f"{chk['grip_force_N']:.4f} N, target within {rtol:.1%})")
@@ -201,12 +199,6 @@ def _refuse(path: Path, grip_N: float, reason: str):
 def forget_checks() -> None:
     """Forget which cache entries this process has checked (what a new process starts with)."""
     _checked_this_process.clear()
-
-
-#: a computed state may be re-accepted at up to this multiple of the residual it was saved
-#: with (Newton's energy test can accept a step above ``tolerance_N``, equilibrium_check's
-#: docstring); a changed law moves the residual by orders of magnitude more
-RESIDUAL_SLACK = 1.5
 
 
 def record_computed_check(path: Path, setup, state, extra: dict | None = None) -> None:

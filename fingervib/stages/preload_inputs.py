@@ -63,3 +63,21 @@ def record_inputs(source: dict, config: Config, preset: str, grip_N: float, mesh
     """``source`` (a ``*.source.json`` record) with what the state was computed from."""
     return dict(source, inputs=preload_inputs(config), preset=preset, grip_N=float(grip_N),
                 mesh_hash=mesh.content_hash())
+
+
+#: a computed state may be re-accepted at up to this multiple of the residual it was saved
+#: with (Newton's energy test can accept a step above ``tolerance_N``, equilibrium_check's
+#: docstring); a changed law moves the residual by orders of magnitude more
+RESIDUAL_SLACK = 1.5
+
+
+def equilibrium_accepted(chk: dict, source: dict, grip_N: float) -> tuple[bool, float, float]:
+    """Whether a stored state's ``fe_core.preload.equilibrium_check`` ``chk`` makes it an
+    equilibrium of the installed code: the residual within Newton's acceptance or
+    ``RESIDUAL_SLACK`` × the residual it was computed with (``source``, its ``*.source.json``),
+    the grip within the root search's tolerance. Returns (accepted, residual bound, grip rtol)."""
+    from fe_core.preload import PreloadParams
+    bound = max(chk["tolerance_N"], source.get("computed_residual_N", 0.0) * RESIDUAL_SLACK)
+    rtol = PreloadParams().grip_rtol
+    ok = chk["residual_N"] <= bound and abs(chk["grip_force_N"] / float(grip_N) - 1.0) <= rtol
+    return ok, bound, rtol
