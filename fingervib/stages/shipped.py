@@ -53,7 +53,8 @@ def serve_shipped_preload(preset: str, path: Path, grip_N: float, setup):
     (``fe_core.preload.equilibrium_check``). Returns the state, or None (failing the check:
     then it is said and the ramp runs)."""
     src = shipped_preload_path(preset, path)
-    from fe_core.preload import PreloadParams, PreloadState, equilibrium_check
+    from fe_core.preload import PreloadState, equilibrium_check
+    from fingervib.stages.preload_inputs import equilibrium_accepted
     try:
         state = PreloadState.load(src)
         chk = equilibrium_check(setup, state)
@@ -61,9 +62,8 @@ def serve_shipped_preload(preset: str, path: Path, grip_N: float, setup):
         log(f"preload {grip_label(grip_N)} N: shipped state {src.name} not usable ({exc}); "
             "computing it")
         return None
-    rtol = PreloadParams().grip_rtol
-    if not (chk["residual_N"] <= chk["tolerance_N"]
-            and abs(chk["grip_force_N"] / grip_N - 1.0) <= rtol):
+    ok, _, rtol = equilibrium_accepted(chk, {}, grip_N)   # no residual of its own recorded
+    if not ok:
         log(f"preload {grip_label(grip_N)} N: shipped state {src.name} is not an equilibrium of "
             f"the current code (residual {chk['residual_N']:.3g} N, acceptance "
             f"{chk['tolerance_N']:.3g} N; grip {chk['grip_force_N']:.4f} N, target within "
