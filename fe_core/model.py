@@ -79,7 +79,9 @@ class CoveringSpringParams:
     Rayleigh α = 100 1/s, β = 2.5e-5 s. E_eff = normal_modulus_factor · μ_c: 3 is the uniaxial
     modulus of an incompressible layer with free lateral surfaces (2.69 MPa), the lower bound of
     a thin layer's compression modulus; the constrained modulus K + 4μ/3 (2 GPa with D1 = 1e-9)
-    would hold only for a laterally confined layer. The unpreloaded skin (μ ≈ 3.4 kPa) is
+    would hold only for a laterally confined layer. The covering bonded to the handle lies in
+    between: measured under the preloaded contact forces, a uniform factor of ~11
+    (``bench/bench_covering_layer.py``; ``fe_core.linearise`` can use the layer itself). The unpreloaded skin (μ ≈ 3.4 kPa) is
     ~260× softer in shear than the covering, so the choice hardly changes the finger's response. tangential_ratio None → k_t = μ_c A/t
     (ratio 1/3, the layer's own shear stiffness: sticking contact). thickness_m None → the
     mesh's ``covering_thickness_m``.
@@ -373,30 +375,41 @@ CONTACT_FORCE_NAMES = ("grip_normal", "contact_force_x", "contact_force_y", "con
 def contact_force_operator(T: sp.csr_matrix, cdofs: np.ndarray, cs: Mapping) -> dict:
     """Linear functionals of the contact springs' force on the finger (N).
 
-    Rows ``CONTACT_FORCE_NAMES``: grip_normal = Σ_i k_n,i n_i·(u_h − u_i) (compression of the
-    covering, positive when the skin presses on the handle); contact_force_* = Σ_i K_i (u_h − u_i)
-    (the springs' total force on the finger, i.e. minus the force on the handle). With the
-    covering's damping, F(ω) = (CK + iω CC) q + (DK + iω DC) u_h.
+    Rows ``CONTACT_FORCE_NAMES``: grip_normal = Σ_i n_i·f_i (compression of the covering,
+    positive when the skin presses on the handle); contact_force_* = Σ_i f_i (the springs'
+    total force on the finger, i.e. minus the force on the handle), with the spring forces
+    f = K (u_h − u) on the contact nodes' DOF triplets ``cdofs`` (k, 3). ``cs["K"]``, ``cs["C"]``
+    are per-node blocks (k, 3, 3) or, for a covering that couples the nodes
+    (``fe_core.covering_layer.bonded_layer_stiffness``), full (3k, 3k) matrices. For a block
+    K_i = k_n n nᵀ + k_t (I − n nᵀ) − (t_N/r)(P⊥ − n nᵀ), n_iᵀ K_i = k_n n_iᵀ (n ⊥ the axis).
+    With the covering's damping, F(ω) = (CK + iω CC) q + (DK + iω DC) u_h.
     """
     n_fe = T.shape[0]
-    normal_rows = cs["k_n"][:, None] * cs["normals"]  # (k, 3)
-    c_n = np.einsum("ki,kij,kj->k", cs["normals"], cs["C"], cs["normals"])
-    damp_rows = c_n[:, None] * cs["normals"]
+    k = len(cs["normals"])
+    S = np.zeros((4, 3 * k))                     # grip_normal and the x, y, z sums
+    S[0] = np.asarray(cs["normals"]).ravel()
+    for a in range(3):
+        S[1 + a, a::3] = 1.0
+    rep = S[1:].T                                # (3k, 3): the handle's motion at every node
 
-    def fe_rows(normal, blocks):
+    def matrix(m):
+        m = np.asarray(m)
+        if m.ndim == 2:
+            return m
+        return sp.block_diag(list(m), format="csr") if len(m) else sp.csr_matrix((0, 0))
+
+    def fe_rows(m):
         R = np.zeros((4, n_fe))
-        np.add.at(R[0], cdofs.ravel(), -normal.ravel())
-        for a in range(3):
-            np.add.at(R[1 + a], cdofs.ravel(), -blocks[:, a, :].ravel())
+        np.add.at(R.T, np.asarray(cdofs).ravel(), -np.asarray((matrix(m).T @ S.T)))
         return R
 
-    def feed(normal, blocks):
-        return np.vstack([normal.sum(axis=0), blocks.sum(axis=0)])
+    def feed(m):
+        return np.asarray(S @ (matrix(m) @ rep))
 
-    CK = sp.csr_matrix(fe_rows(normal_rows, cs["K"])) @ T
-    CC = sp.csr_matrix(fe_rows(damp_rows, cs["C"])) @ T
+    CK = sp.csr_matrix(fe_rows(cs["K"])) @ T
+    CC = sp.csr_matrix(fe_rows(cs["C"])) @ T
     return {"names": CONTACT_FORCE_NAMES, "CK": CK.tocsr(), "CC": CC.tocsr(),
-            "DK": feed(normal_rows, cs["K"]), "DC": feed(damp_rows, cs["C"])}
+            "DK": feed(cs["K"]), "DC": feed(cs["C"])}
 
 
 def contact_force(model: SecondOrderModel, q: np.ndarray, u_h: np.ndarray,
