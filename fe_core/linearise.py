@@ -29,7 +29,11 @@ Stiffness (total Lagrangian, tangent at the deformed base state u*):
   ~1 % of k_t at 100 kPa). Slipping nodes of the preload are taken as sticking: the vibration
   amplitude (10 mm/s ↔ µm above 100 Hz) is far below the preload's slip distances.
   ``contact_nodes='tied'`` instead ties the mesh's 'contact' set exactly as
-  ``fe_core.model`` does (the zero-preload check).
+  ``fe_core.model`` does (the zero-preload check). ``covering='bonded_layer'`` replaces the
+  per-node k_n, k_t by the covering as it is, a nearly incompressible layer bonded to the
+  handle (``fe_core.covering_layer.bonded_layer_stiffness``: a (3k, 3k) stiffness coupling
+  every pair of contact nodes through the layer); under the preloaded contact pressures that
+  layer compresses ~4× less than the Winkler law says (``bench/bench_covering_layer.py``).
 - palm mass, its ground and handle links and the joint spring-dashpots: ``fe_core.model``.
 
 Damping: the covering's Rayleigh constants on the contact springs' relative motion,
@@ -199,21 +203,75 @@ def preloaded_contact_springs(points_current: np.ndarray, node_ids: np.ndarray,
     return cs
 
 
+def bonded_layer_springs(cs: dict, points_current: np.ndarray, areas: np.ndarray,
+                         handle_radius_m: float, layer: jt.CoveringLayer,
+                         bulk_Pa: float) -> dict:
+    """``cs`` (``preloaded_contact_springs``) with ``K`` and ``C`` (3k, 3k) of the bonded
+    covering layer instead of per-node springs: K = K_L − the same curvature blocks, C =
+    β_c K_L + α_c ρ_c A_i t I (the covering's Rayleigh constants, as for the springs)."""
+    from .covering_layer import bonded_layer_stiffness
+    ids = np.asarray(cs["node_ids"])
+    K_L = bonded_layer_stiffness(np.asarray(points_current)[ids], np.asarray(areas)[ids],
+                                 handle_radius_m, layer.thickness_m, layer.mu_Pa, bulk_Pa)
+    k = ids.size
+    n = cs["normals"]
+    Pp = np.diag([1.0, 1.0, 0.0])
+    curv = (np.asarray(cs["t_N"], float) / cs["radius_m"])[:, None, None] * (
+        Pp[None] - n[:, :, None] * n[:, None, :])
+    K = K_L.copy()
+    C = layer.beta_s * K_L
+    for i in range(k):
+        K[3 * i:3 * i + 3, 3 * i:3 * i + 3] -= curv[i]
+        C[3 * i:3 * i + 3, 3 * i:3 * i + 3] += layer.alpha_per_s * cs["mass"][i] * np.eye(3)
+    out = dict(cs)
+    out["K"], out["C"] = K, C
+    out["k_n"] = np.einsum("ki,kij,kj->k", n, K_L.reshape(k, 3, k, 3)[np.arange(k), :,
+                                                                      np.arange(k), :], n)
+    return out
+
+
+def _dense_on_dofs(n_dof: int, dofs: np.ndarray, M: np.ndarray) -> sp.csr_matrix:
+    """Sparse (n_dof, n_dof) holding the dense (3k, 3k) ``M`` at the DOF triplets (k, 3)."""
+    d = np.asarray(dofs).ravel()
+    return sp.csr_matrix((np.asarray(M).ravel(), (np.repeat(d, d.size), np.tile(d, d.size))),
+                         shape=(n_dof, n_dof))
+
+
+def _dense_column_on_dofs(n_dof: int, dofs: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """Dense (n_dof, 3): the force per unit handle translation, Σ_j M[:, 3j + b] at the rows."""
+    B = np.zeros((n_dof, 3))
+    M = np.asarray(M)
+    np.add.at(B, np.asarray(dofs).ravel(), M.reshape(M.shape[0], -1, 3).sum(axis=1))
+    return B
+
+
 def linearise(state: PreloadState, mesh, materials: Mapping,
               palm_arm: PalmArmParams = PalmArmParams(), joints: JointParams = JointParams(),
               contact: CoveringSpringParams = CoveringSpringParams(),
               contact_nodes: Literal["active", "tied"] = "active",
-              rayleigh_volumetric: bool = True) -> SecondOrderModel:
+              rayleigh_volumetric: bool = True,
+              covering: Literal["winkler", "bonded_layer"] = "winkler",
+              covering_bulk_Pa: float | None = None) -> SecondOrderModel:
     """SecondOrderModel of small vibrations about ``state`` (see the module docstring).
 
     contact_nodes: 'active' — the preload's candidate nodes with t_N > 0 (the grip model);
     'tied' — the mesh's 'contact' set tied as in ``fe_core.model`` (t_N from the state where
     the node is a candidate, else 0).
+    covering: 'winkler' — each contact node on its own spring k_n n nᵀ + k_t (I − n nᵀ) (the
+    preload's penalty law); 'bonded_layer' — the nodes on the covering as the nearly
+    incompressible layer bonded to the handle it is (``fe_core.covering_layer``:
+    ``bonded_layer_stiffness`` couples every pair of contact nodes through the layer),
+    shear modulus μ_c of ``contact`` and bulk modulus ``covering_bulk_Pa`` (2/D1 of Table 1's
+    covering when ``materials`` has it).
     """
     t0 = time.perf_counter()
     if state.mesh_hash and hasattr(mesh, "content_hash") and mesh.content_hash() != state.mesh_hash:
         raise ValueError("the PreloadState was computed on a different mesh")
+    if covering not in ("winkler", "bonded_layer"):
+        raise ValueError(f"covering must be 'winkler' or 'bonded_layer', got {covering!r}")
     if "covering" in materials and isinstance(materials["covering"], MooneyRivlin):
+        if covering_bulk_Pa is None:
+            covering_bulk_Pa = 2.0 / materials["covering"].D1_per_Pa
         contact = CoveringSpringParams.from_covering(
             materials["covering"], normal_modulus_factor=contact.normal_modulus_factor,
             tangential_ratio=contact.tangential_ratio, thickness_m=contact.thickness_m)
@@ -255,14 +313,21 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
                                    contact.tangential_ratio)
     # vector P2 DOF = 3·node + component for every node, midpoints included (preloaded_fe)
     cdofs = 3 * np.asarray(cs["node_ids"])[:, None] + np.arange(3)
-    Kc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["K"])
-    Cc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["C"])
+    if covering == "bonded_layer" and cs["node_ids"].size:
+        cs = bonded_layer_springs(cs, xcur, areas, mesh.handle_radius_m, layer,
+                                  covering_bulk_Pa)
+        Kc, Cc = (_dense_on_dofs(n_fe, cdofs, cs[k]) for k in ("K", "C"))
+        B_K, B_C = (base.B_K + np.asarray(T.T @ _dense_column_on_dofs(n_fe, cdofs, cs[k]))
+                    for k in ("K", "C"))
+    else:
+        Kc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["K"])
+        Cc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["C"])
+        B_K = base.B_K + np.asarray(T.T @ jt.block_column_on_dofs(n_fe, cdofs, cs["K"]))
+        B_C = base.B_C + np.asarray(T.T @ jt.block_column_on_dofs(n_fe, cdofs, cs["C"]))
     K0 = base.K0 + T.T @ Kc @ T
     if K_rot is not None:
         K0 = K0 + K_rot
     C = base.C + T.T @ Cc @ T
-    B_K = base.B_K + np.asarray(T.T @ jt.block_column_on_dofs(n_fe, cdofs, cs["K"]))
-    B_C = base.B_C + np.asarray(T.T @ jt.block_column_on_dofs(n_fe, cdofs, cs["C"]))
 
     # one sparsity pattern again (PARDISO analysis reuse over the sweep)
     n = base.n_dof
@@ -271,7 +336,8 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
     on_P = [sp.csr_matrix((d, P.indices.copy(), P.indptr.copy()), shape=(n, n)) for d in data]
     meta = dict(base.meta)
     meta["contact"] = {k: cs[k] for k in ("node_ids", "normals", "k_n", "k_t", "mass", "t_N")} \
-        | {"areas": areas[cs["node_ids"]], "layer": layer, "mode": contact_nodes}
+        | {"areas": areas[cs["node_ids"]], "points_m": xcur[cs["node_ids"]], "layer": layer,
+           "mode": contact_nodes, "covering": covering}
     meta["contact_force"] = contact_force_operator(T, cdofs, cs)
     meta["preload"] = {"grip_force_N": state.grip_force_N,
                        "moment_scale_Nm": state.moment_scale_Nm,

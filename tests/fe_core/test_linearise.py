@@ -117,3 +117,44 @@ def test_preloaded_model_transmissibility_tends_to_one(grip_model):
     assert np.all(np.isfinite(T)) and np.all(T > 0)
     # the palm is also grounded (K_ground ≪ K_L), so the DC limit is near but not exactly 1
     assert 0.8 < T[0] < 1.2
+
+
+def test_bonded_layer_covering_is_wired_like_the_springs(grip_model, mesh, materials):
+    """``covering='bonded_layer'``: the layer's (3k, 3k) stiffness enters K0, B_K and the
+    contact-force rows consistently (a rigid translation with the handle stretches nothing),
+    the model stays symmetric and stable, and a normal push of the contact nodes gives the
+    force of ``bonded_layer_stiffness`` computed here on its own — larger than the Winkler
+    springs' Σ k_n δ, since the bonded nearly incompressible layer cannot thin locally."""
+    from fe_core.covering_layer import bonded_layer_stiffness
+    from fe_core.model import contact_force
+    from tests.fe_core.test_model import rigid_translation_q
+    st, lin_w = grip_model
+    lin = linearise(st, mesh, materials, covering="bonded_layer")
+    u = np.array([1e-4, -2e-4, 3e-4])
+    for m in (lin_w, lin):
+        F = contact_force(m, rigid_translation_q(m, u), u)
+        scale = np.abs(m.meta["contact"]["k_n"]).sum() * np.abs(u).max()
+        assert np.abs(F).max() <= 1e-9 * scale           # round-off of N/m × m sums
+    for A in (lin.K0, lin.C):
+        assert is_symmetric(A, 1e-10)
+    K_static = lin.K0 + sum((K * float(np.real(w(0.0))) for K, w in lin.K_visco),
+                            sp.csr_matrix(lin.K0.shape))
+    assert _negative_eigenvalues(K_static) == 0
+    c = lin.meta["contact"]
+    assert c["covering"] == "bonded_layer"
+    pos = np.full(lin.meta["n_fe"], -1)
+    pos[lin.meta["free_dofs"]] = np.arange(lin.meta["free_dofs"].size)
+    dofs = pos[3 * np.asarray(c["node_ids"])[:, None] + np.arange(3)]
+    assert np.all(dofs >= 0)
+    delta = 5e-6
+    q = np.zeros(lin.n_dof)
+    q[dofs.ravel()] = (-delta * c["normals"]).ravel()
+    grip = contact_force(lin, q, np.zeros(3))[0]
+    cov = materials["covering"]
+    K_L = bonded_layer_stiffness(c["points_m"], c["areas"], mesh.handle_radius_m,
+                                 mesh.covering_thickness_m, 2 * (cov.C10_Pa + cov.C01_Pa),
+                                 2 / cov.D1_per_Pa)
+    n = np.asarray(c["normals"]).ravel()
+    # the curvature blocks are ⟂ n, so n·K·n is the layer's alone (same inputs: to round-off)
+    assert grip == pytest.approx(delta * n @ K_L @ n, rel=1e-9)
+    assert grip > 1.5 * delta * lin_w.meta["contact"]["k_n"].sum()
