@@ -50,6 +50,13 @@ against ``penetration_tol_m``; the pipeline logs it and writes both to summary.j
 ``covering_compression_m`` / ``covering_compression_limit_m``). On the coarse finger the
 compression is 0.16 / 0.27 / 0.38 mm at 15 / 30 / 50 N (bench/bench_preload.py), inside that
 range; an incompressible neo-Hookean layer would be ~20 % stiffer than the linear law at 16 %.
+Measured since (``bench/bench_covering_layer.py``, ``fe_core.covering_layer``): the covering
+bonded to the handle and nearly incompressible (K = 2/D1 = 2 GPa) cannot thin locally the way
+a layer with free lateral faces does; under the contact forces of the coarse 30 N state it
+compresses 0.13 mm at most (9 % of t, inside the linear range), against the Winkler law's
+0.41 mm, i.e. a uniform Winkler modulus ~11 μ_c instead of 3 μ_c. The preload keeps the
+Winkler law: re-solved at 17.7 μ_c the state has the same strain to 0.05 % (same bench);
+the vibration model can take the layer itself (``linearise(covering="bonded_layer")``).
 
 Load control: the mean flexion, not the moment
 ----------------------------------------------
