@@ -10,7 +10,12 @@ Pieces:
   python-control block such as ``lumped.shaker.triaxial_shaker_block`` with a drive callable).
 - :class:`ZohBlock` - a python-control ``StateSpace`` stepped by its exact ZOH discretisation,
   used for the optional palm/arm block that exchanges MCP motion and force with the FMU.
-- :func:`simulate` - the master loop at a fixed communication step (default 1/20000 s).
+- :func:`simulate` - the master loop at a fixed communication step (default 1/20000 s);
+  ``coupling="jacobi"`` exchanges every signal once per step at its start, as libcosim does.
+- :func:`simulate_jacobi` - that Jacobi master for a whole rig of LTI blocks around the FMU
+  (finger + palm/arm + shaker + excitation, the connections of ``fmu_src.ssp``): what libcosim
+  computes running ``FingerRig.ssp``; :class:`SineSignals` - a sine source for any signals
+  (the shaker's coil voltages).
 - :func:`stepped_sine` - lock-in amplitude/phase over whole periods after the transient
   (settling checked, not assumed); :func:`swept_sine` - H1 estimate from a chirp.
 
@@ -24,7 +29,8 @@ point values at the communication points; the transmissibility is referred to th
 """
 from fingervib.errors import CosimError
 from fingervib.cosim.fmu import AXES, DEFAULT_DT, FingerFmu
-from fingervib.cosim.master import DEFAULT_PALM_TO_FMU, CosimResult, _Run, simulate
+from fingervib.cosim.master import COUPLINGS, DEFAULT_PALM_TO_FMU, CosimResult, _Run, simulate
+from fingervib.cosim.jacobi import JacobiResult, SineSignals, simulate_jacobi
 from fingervib.cosim.measure import (FmuSteppedSineResult, SweptSineResult, stepped_sine,
                                      swept_sine)
 from fingervib.cosim.sources import (ArrayHandle, CallableHandle, ChirpHandle, HandleSource,
@@ -33,4 +39,5 @@ from fingervib.cosim.sources import (ArrayHandle, CallableHandle, ChirpHandle, H
 __all__ = ["CosimError", "FingerFmu", "DEFAULT_DT", "AXES", "DEFAULT_PALM_TO_FMU", "CosimResult",
            "simulate", "FmuSteppedSineResult", "SweptSineResult", "stepped_sine", "swept_sine",
            "HandleSource", "SineHandle", "ChirpHandle", "ArrayHandle", "CallableHandle",
-           "StateSpaceHandle", "ZohBlock", "_Run"]
+           "StateSpaceHandle", "ZohBlock", "_Run", "COUPLINGS", "JacobiResult", "SineSignals",
+           "simulate_jacobi"]

@@ -266,9 +266,13 @@ class _Run:
         return ys, zs
 
 
+COUPLINGS = ("extrapolated", "jacobi")
+
+
 def simulate(fmu: FingerFmu, source: HandleSource, duration_s: float, dt: float = DEFAULT_DT,
              parameters: Mapping[str, float] | None = None, palm=None,
-             palm_to_fmu: Mapping[str, str] | None = None) -> CosimResult:
+             palm_to_fmu: Mapping[str, str] | None = None,
+             coupling: str = "extrapolated") -> CosimResult:
     """Run the FMU (and optional palm/arm block) for ``duration_s`` at communication step ``dt``.
 
     ``parameters`` e.g. ``{"grip_force_N_static": 30.0}``. ``palm``: a python-control
@@ -276,10 +280,20 @@ def simulate(fmu: FingerFmu, source: HandleSource, duration_s: float, dt: float 
     (``mcp_force_*``) or handle signals (``handle_disp_*``, ``handle_vel_*``: use a source that
     provides them, e.g. :class:`SineHandle`); its outputs feed FMU inputs by ``palm_to_fmu``
     (default ``palm_acc_* -> mcp_acc_*``, plus equal names).
+
+    ``coupling``: ``"extrapolated"`` (default: the palm's signals held at mid-step
+    extrapolations, its feedthrough evaluated with the finger's current output; the more
+    accurate per step) or ``"jacobi"`` (every signal exchanged once per step with its value at
+    the step's start: libcosim's fixed-step algorithm, so a run equals libcosim running the
+    same blocks as FMUs, ``fmu_src.ssp``; ``fingervib.cosim.jacobi``).
     """
     n = int(round(duration_s / dt))
     if n < 1:
         raise ValueError("duration shorter than one step")
+    if coupling not in COUPLINGS:
+        raise ValueError(f"coupling must be one of {COUPLINGS}, not {coupling!r}")
+    if coupling == "jacobi":
+        return _simulate_jacobi(fmu, source, n, dt, parameters, palm, palm_to_fmu)
     run = _Run(fmu, source, parameters, palm, palm_to_fmu, dt)
     y0 = run.y.copy()
     t, ys, zs = run.advance(n)
@@ -289,3 +303,37 @@ def simulate(fmu: FingerFmu, source: HandleSource, duration_s: float, dt: float 
         palm_out = np.vstack([zs, zs[-1:]])  # palm outputs at t_0..t_{N-1}; last repeated
     return CosimResult(tt, list(fmu.outputs), np.vstack([y0, ys]), source.sample(tt)[:, run._ref_idx],
                        palm_out, list(run.palm.output_names) if run.palm else [])
+
+
+def _simulate_jacobi(fmu, source, n, dt, parameters, palm, palm_to_fmu) -> CosimResult:
+    """``simulate(coupling="jacobi")``: the same wiring as the default coupling (source signals
+    to the FMU inputs of the same name; palm outputs by ``palm_to_fmu`` and equal names; palm
+    inputs from FMU outputs or the source) through ``jacobi.simulate_jacobi``."""
+    from fingervib.cosim.jacobi import FINGER, simulate_jacobi
+    src_names = list(source.names)
+    handle_acc = _names("handle_acc")
+    if not set(handle_acc) <= set(src_names):
+        raise CosimError(f"handle source must provide {handle_acc}, has {src_names}")
+    conns = [("source", n_, FINGER, n_) for n_ in fmu.inputs if n_ in src_names]
+    blocks = {}
+    if palm is not None:
+        pb = ZohBlock(palm)
+        blocks["palm"] = palm
+        mapping = dict(DEFAULT_PALM_TO_FMU if palm_to_fmu is None else palm_to_fmu)
+        for n_ in pb.output_names:
+            mapping.setdefault(n_, n_)
+        fed = {c[3] for c in conns}
+        conns += [("palm", pn, FINGER, fn) for pn, fn in mapping.items()
+                  if fn in fmu.inputs and pn in pb.output_names and fn not in fed]
+        for n_ in pb.input_names:
+            if n_ in fmu.outputs:
+                conns.append((FINGER, n_, "palm", n_))
+            elif n_ in src_names:
+                conns.append(("source", n_, "palm", n_))
+            else:
+                raise CosimError(f"palm/arm input {n_!r} is neither an FMU output nor a handle signal "
+                                 f"({src_names})")
+    r = simulate_jacobi(fmu, source, n * dt, dt, parameters, blocks, conns, source_element="source")
+    ref = source.sample(r.t)[:, [src_names.index(a) for a in handle_acc]]
+    return CosimResult(r.t, r.names[FINGER], r.values[FINGER], ref,
+                       r.values.get("palm"), r.names.get("palm", []))

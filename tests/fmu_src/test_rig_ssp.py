@@ -1,14 +1,17 @@
-"""The rig as FMUs and an SSP (issue 22 item 3): PalmArm.fmu and HandleSine.fmu (native C
-state-space FMUs), FingerRig.ssp run by libcosim (libcosimpy) on its own.
+"""The rig as FMUs and SSPs (issue 22 item 3): PalmArm.fmu, Shaker.fmu, ShakerDrive.fmu and
+HandleSine.fmu (native C state-space FMUs); FingerOnHandle.ssp (finger + palm on a prescribed
+handle) and FingerRig.ssp (finger + palm/arm + shaker + excitation) run by libcosim (libcosimpy)
+on its own.
 
-References: python-control's / fmu_src.stepper's ZOH of lumped.palm_arm for the palm FMU,
-fingervib.cosim.SineHandle for the source FMU, and for the libcosim run a fixed-step Jacobi
-master written here over fmpy (the finger FMU through fingervib.cosim.FingerFmu, the palm as its
-exact ZOH matrices, the handle as SineHandle step averages): libcosim's algorithm, which
-exchanges every connection once per step with the values at the step's start. fingervib.cosim
-couples the palm differently (signals extrapolated to mid-step, the palm's feedthrough evaluated
-with the finger's current output), so against it the libcosim run agrees only to first order
-in the step: the last test checks that order, not an equality.
+References: python-control's / fmu_src.stepper's ZOH of lumped.palm_arm and lumped.shaker for
+the block FMUs, fingervib.cosim.SineHandle / SineSignals for the sources; for the libcosim runs
+(1) a fixed-step Jacobi master written here over fmpy (libcosim's algorithm: every connection
+exchanged once per step with the values at the step's start), (2) fingervib.cosim with
+coupling="jacobi" / simulate_jacobi, which the issue asks the SSP to equal within 1e-6 of
+scale, and (3) the direct harmonic solve of the same linear rig (python-control's
+interconnection of the synthetic ROM, the palm and the shaker, evaluated at iw), which the SSP's
+stepped sine must meet within the co-simulation check's tolerance (2 % where |T| >= 2 % of its
+peak, fingervib.stages.cosim_check).
 """
 import shutil
 
@@ -17,11 +20,13 @@ import pytest
 
 from fmu_src import native_fmu, romdata, ssp, statespace_fmu
 from fmu_src.stepper import zoh
-from lumped.palm_arm import PALM_INPUTS, PALM_OUTPUTS, palm_arm_matrices
+from lumped.palm_arm import PALM_INPUTS, PALM_OUTPUTS, palm_arm_block, palm_arm_matrices
 from lumped.params import PalmArmParams
+from lumped.shaker import triaxial_shaker_block
 from tests.fmu_src.synthetic_rom import write_synthetic_stack
 
 libcosimpy = pytest.importorskip("libcosimpy")
+from libcosimpy.CosimEnums import CosimVariableCausality  # noqa: E402
 from libcosimpy.CosimLogging import CosimLogLevel  # noqa: E402
 from libcosimpy.CosimExecution import CosimExecution  # noqa: E402
 from libcosimpy.CosimLogging import log_output_level  # noqa: E402
@@ -35,6 +40,10 @@ GRIP = 22.0                # between the synthetic levels 10 and 30 N
 N = 400
 
 
+VOLTS = [f"shaker_voltage_{a}" for a in "xyz"]
+SHAKER = triaxial_shaker_block()
+
+
 @pytest.fixture(scope="module")
 def built(tmp_path_factory):
     out = tmp_path_factory.mktemp("rig")
@@ -42,29 +51,55 @@ def built(tmp_path_factory):
     return dict(out=out, finger=native_fmu.build_native_fmu(stack, out),
                 palm=statespace_fmu.build_palm_arm_fmu(
                     out, palm_arm_matrices(PalmArmParams(), (0.0, 1.0, 0.0)),
-                    PALM_INPUTS, PALM_OUTPUTS))
+                    PALM_INPUTS, PALM_OUTPUTS),
+                shaker=statespace_fmu.build_shaker_fmu(
+                    out, (SHAKER.A, SHAKER.B, SHAKER.C, SHAKER.D), list(SHAKER.input_labels),
+                    list(SHAKER.output_labels)))
 
 
-def rig_ssp(built, dt):
+def handle_ssp(built, dt):
     src = statespace_fmu.build_sine_source_fmu(built["out"] / f"src_{dt:g}", FREQ, PHASOR, dt)
-    return ssp.write_rig_ssp(built["out"] / f"ssp_{dt:g}", built["finger"], built["palm"], src, GRIP, dt)
+    return ssp.write_handle_ssp(built["out"] / f"ssp_{dt:g}", built["finger"], built["palm"], src,
+                                GRIP, dt)
 
 
-def run_libcosim(ssp_path, dt, n):
-    """Finger outputs after each of n steps (n, p) and their names, libcosim on its own."""
-    from fmpy import read_model_description
+def drive_volts(freq_hz, direction=(1.0, 1.0, 1.0)):
+    """Coil voltage phasors that move the palm-loaded handle with unit acceleration along
+    ``direction`` (lumped.shaker.drive_phasors on lumped.interconnect.palm_arm_on_shaker; the
+    finger's load makes the real motion differ a little, so the tests measure it)."""
+    from lumped.interconnect import palm_arm_on_shaker
+    from lumped.shaker import drive_phasors
+    w = 2 * np.pi * freq_hz
+    target = np.asarray(direction, complex) / np.linalg.norm(direction) / (1j * w)  # velocity
+    return drive_phasors(palm_arm_on_shaker(), w, target, VOLTS, [f"handle_vel_{a}" for a in "xyz"])
+
+
+def rig_ssp(built, freq_hz, dt, grip=GRIP):
+    tag = f"{freq_hz:g}_{dt:g}_{grip:g}"
+    drive = statespace_fmu.build_shaker_drive_fmu(built["out"] / f"drive_{tag}", freq_hz,
+                                                  drive_volts(freq_hz), dt)
+    return ssp.write_rig_ssp(built["out"] / f"rig_{tag}", built["finger"], built["palm"],
+                             built["shaker"], drive, grip, dt)
+
+
+def run_libcosim(ssp_path, dt, n, elements=("finger",)):
+    """{element: (outputs after each of n steps (n, p), their names)}, libcosim on its own."""
     log_output_level(CosimLogLevel.WARNING)
     ex = CosimExecution.from_ssp_file(str(ssp_path), step_size=int(round(dt * 1e9)))  # ns
     obs = CosimObserver.create_last_value()
     ex.add_observer(obs)
-    i = ex.slave_index_from_instance_name("finger")
-    md = read_model_description(str(ssp_path.parent.parent / "FingerFE_native.fmu"))
-    outs = [v for v in md.modelVariables if v.causality == "output"]
-    ys = []
-    for _ in range(n):
+    idx, refs, names = {}, {}, {}
+    for e in elements:
+        idx[e] = ex.slave_index_from_instance_name(e)
+        outs = [v for v in ex.slave_variables(idx[e])
+                if CosimVariableCausality(v.causality) == CosimVariableCausality.OUTPUT]
+        refs[e], names[e] = [v.reference for v in outs], [v.name.decode() for v in outs]
+    ys = {e: np.empty((n, len(refs[e]))) for e in elements}
+    for k in range(n):
         assert ex.step()
-        ys.append(obs.last_real_values(i, [v.valueReference for v in outs]))
-    return np.array(ys), [v.name for v in outs]
+        for e in elements:
+            ys[e][k] = obs.last_real_values(idx[e], refs[e])
+    return {e: (ys[e], names[e]) for e in elements}
 
 
 def jacobi_fmpy(finger_fmu, dt, n):
@@ -155,9 +190,10 @@ def test_sine_source_fmu_gives_the_step_averages_of_sinehandle(built, tmp_path):
     assert scaled(y, held) <= 1e-12
 
 
-def test_ssp_runs_in_libcosimpy_and_matches_the_jacobi_fmpy_master(built):
-    pkg = rig_ssp(built, DT)
-    ys, names = run_libcosim(pkg, DT, N)
+def test_handle_ssp_runs_in_libcosimpy_and_matches_the_jacobi_fmpy_master(built):
+    from fingervib.cosim import FingerFmu, SineHandle, simulate
+    pkg = handle_ssp(built, DT)
+    ys, names = run_libcosim(pkg, DT, N)["finger"]
     yj, jn = jacobi_fmpy(built["finger"], DT, N)
     yj = yj[:, [jn.index(n) for n in names]]
     # the parameter binding reached the finger: grip_force_N = static grip + dynamic part
@@ -166,15 +202,26 @@ def test_ssp_runs_in_libcosimpy_and_matches_the_jacobi_fmpy_master(built):
     assert scaled(ys, yj) <= 1e-12
     # the palm loop is closed: the MCP force moves the finger (a run without the palm differs)
     assert np.abs(ys[:, names.index("mcp_force_x")]).max() > 0
+    # fingervib.cosim's Jacobi coupling is this algorithm: the issue's 1e-6 of scale
+    with FingerFmu(built["finger"]) as f:
+        r = simulate(f, SineHandle(FREQ, PHASOR), N * DT, DT, {"grip_force_N_static": GRIP},
+                     palm=palm_arm_block(), coupling="jacobi")
+        free = simulate(f, SineHandle(FREQ, PHASOR), N * DT, DT, {"grip_force_N_static": GRIP},
+                        coupling="jacobi")
+    yf = r.y[1:, [r.outputs.index(nm) for nm in names]]
+    err = scaled(ys, yf)
+    print(f"FingerOnHandle.ssp in libcosim vs fingervib.cosim (jacobi): {err:.3g} of scale")
+    assert err <= 1e-6
+    assert scaled(free.y[1:, [free.outputs.index(nm) for nm in names]], yf) > 1e-3  # the palm acts
 
 
-def test_libcosim_rig_converges_to_fingervib_cosim_at_first_order_in_the_step(built):
+def test_libcosim_handle_rig_converges_to_the_extrapolated_coupling_at_first_order(built):
     from fingervib.cosim import FingerFmu, SineHandle, simulate
     from lumped.palm_arm import palm_arm_block
     errs = []
     for dt in (DT, DT / 2):
         n = int(round(N * DT / dt))
-        ys, names = run_libcosim(rig_ssp(built, dt), dt, n)
+        ys, names = run_libcosim(handle_ssp(built, dt), dt, n)["finger"]
         with FingerFmu(built["finger"]) as f:
             r = simulate(f, SineHandle(FREQ, PHASOR), n * dt, dt, {"grip_force_N_static": GRIP},
                          palm=palm_arm_block())
@@ -185,3 +232,124 @@ def test_libcosim_rig_converges_to_fingervib_cosim_at_first_order_in_the_step(bu
           f"dt = {DT / 2:g}: {errs[1]:.3g}")
     # one-step-delayed (Jacobi) exchange vs mid-step extrapolation: the error halves with dt
     assert 0.4 <= errs[1] / errs[0] <= 0.6
+
+
+def test_shaker_and_drive_fmus_validate_and_match_lumped_shaker(built, tmp_path):
+    from fmpy import read_model_description, simulate_fmu
+    from fmpy.validation import validate_fmu
+    from fingervib.cosim import SineSignals
+    assert validate_fmu(str(built["shaker"])) == []
+    md = read_model_description(str(built["shaker"]))
+    assert [v.name for v in md.modelVariables] == list(SHAKER.input_labels) + list(SHAKER.output_labels)
+    deps = {u.variable.name: {d.name for d in u.dependencies} for u in md.outputs}
+    # acceleration: feedthrough 1/m from the external force only; displacement, velocity: none
+    assert deps["handle_acc_x"] == {"handle_ext_force_x"} and deps["handle_disp_y"] == set()
+    units = {v.name: (v.unit, v.declaredType) for v in md.modelVariables}
+    assert units["shaker_voltage_x"][0] == "V" and units["coil_current_z"][0] == "A"
+    us = np.random.default_rng(2).standard_normal((300, 6)) * [1, 1, 1, 0.1, 0.1, 0.1]
+    t = DT * np.arange(300)
+    sig = np.zeros(300, dtype=[("time", float)] + [(n, float) for n in SHAKER.input_labels])
+    sig["time"] = t
+    for j, n in enumerate(SHAKER.input_labels):
+        sig[n] = us[:, j]
+    # fmpy's master holds the inputs at the communication points: the ZOH reference
+    r = simulate_fmu(str(built["shaker"]), stop_time=float(t[-1]), step_size=DT, output_interval=DT,
+                     input=sig, output=list(SHAKER.output_labels))
+    Ad, Bd = zoh(SHAKER.A, SHAKER.B, DT)
+    x, ref = np.zeros(9), []
+    for k in range(len(r) - 1):
+        x = Ad @ x + Bd @ us[k]
+        ref.append(SHAKER.C @ x + SHAKER.D @ us[k])
+    y = np.column_stack([r[n] for n in SHAKER.output_labels])[1:]
+    assert scaled(y, np.array(ref)) <= 1e-12
+    volts = drive_volts(150.0)
+    drive = statespace_fmu.build_shaker_drive_fmu(tmp_path, 150.0, volts, DT)
+    assert validate_fmu(str(drive)) == []
+    r = simulate_fmu(str(drive), stop_time=200 * DT, output_interval=DT)
+    held = SineSignals(150.0, volts, VOLTS).block(0.0, DT, len(r))
+    assert scaled(np.column_stack([r[n] for n in VOLTS]), held) <= 1e-12
+
+
+def rig_jacobi(built, freq_hz, dt, n, grip=GRIP, palm=True):
+    """fingervib.cosim's Jacobi master on the rig of FingerRig.ssp (lumped blocks, fmpy)."""
+    from fingervib.cosim import FingerFmu, SineSignals, simulate_jacobi
+    blocks = {"palm": palm_arm_block(), "shaker": SHAKER}
+    conns = ssp.rig_connections()
+    if not palm:  # the palm's loads left out: neither the MCP loop nor the handle links
+        conns = [c for c in conns if "palm" not in (c[0], c[2])]
+    with FingerFmu(built["finger"]) as f:
+        return simulate_jacobi(f, SineSignals(freq_hz, drive_volts(freq_hz), VOLTS), n * dt, dt,
+                               {"grip_force_N_static": grip}, blocks, conns)
+
+
+def test_rig_ssp_with_shaker_runs_in_libcosimpy_and_equals_fingervib_cosim(built):
+    """FingerRig.ssp (finger + palm/arm + shaker + coil-voltage excitation) loaded and run by
+    libcosim alone equals fingervib.cosim's Jacobi master over fmpy within the issue's 1e-6 of
+    each output's scale (finger and shaker outputs alike)."""
+    pkg = rig_ssp(built, FREQ, DT)
+    n = 2 * N
+    r = rig_jacobi(built, FREQ, DT, n)
+    errs = {}
+    runs = run_libcosim(pkg, DT, n, ("finger", "shaker", "palm"))
+    for element, (ys, names) in runs.items():
+        ref = r.values[element][1:, [r.names[element].index(nm) for nm in names]]
+        errs[element] = scaled(ys, ref)
+    print("FingerRig.ssp in libcosim vs fingervib.cosim.simulate_jacobi, max error / scale:",
+          {k: f"{v:.3g}" for k, v in errs.items()})
+    assert max(errs.values()) <= 1e-6
+    # every block acts: the handle moves, the palm loads the shaker and holds the MCP joint
+    assert np.abs(r["shaker", "handle_acc_x"]).max() > 0.5
+    free = rig_jacobi(built, FREQ, DT, n, palm=False)
+    assert scaled(free.values["finger"], r.values["finger"]) > 1e-3
+    assert scaled(free.values["shaker"][:, :9], r.values["shaker"][:, :9]) > 1e-3
+
+
+def lockin_libcosim(built, freq_hz, dt_max, settle_s, grip):
+    """Stepped sine on FingerRig.ssp in libcosim: phasors of the finger's segment accelerations
+    and the shaker's handle acceleration over a whole-period window after ``settle_s``."""
+    from lumped.signals import whole_period_phasors, whole_period_window
+    _, n_win, dt = whole_period_window(freq_hz, dt_max, 4, 0.02)
+    n_settle = int(np.ceil(settle_s / (n_win * dt))) * n_win
+    pkg = rig_ssp(built, freq_hz, dt, grip)
+    n = n_settle + n_win
+    t = dt * np.arange(1, n + 1)[n_settle:]
+    runs = run_libcosim(pkg, dt, n, ("finger", "shaker"))
+    (yf, fnames), (ysh, snames) = runs["finger"], runs["shaker"]
+    seg = whole_period_phasors(t, yf[n_settle:], freq_hz)
+    hand = whole_period_phasors(t, ysh[n_settle:], freq_hz)
+    return (dict(zip(fnames, seg)), dict(zip(snames, hand)))
+
+
+def test_rig_ssp_stepped_sine_matches_the_direct_harmonic_solve(built):
+    """The SSP's steady state against the direct harmonic solve of the same linear rig (the
+    synthetic ROM, lumped.palm_arm and lumped.shaker joined by python-control and evaluated at
+    iw under the same coil voltages): eq. 7's T = |segment acc| / |handle acc| within the
+    co-simulation check's 2 % (fingervib.stages.cosim_check: where |T| >= 2 % of its peak,
+    which every point here is); the handle acceleration itself within 2 %."""
+    import control as ct
+    from tests.fmu_src.synthetic_rom import chain_model
+    grip = 30.0  # a level of the synthetic stack: the reference needs no blend
+    A, B, C, fin, fout = chain_model(grip)
+    finger = ct.ss(A, B, C, 0, inputs=fin, outputs=fout, name="finger")
+    names = lambda p: [f"{p}_{a}" for a in "xyz"]  # noqa: E731
+    glue = ct.ss(np.zeros((0, 0)), np.zeros((0, 6)), np.zeros((6, 0)), np.eye(6),
+                 inputs=names("palm_acc") + names("palm_force_on_handle"),
+                 outputs=names("mcp_acc") + names("handle_ext_force"), name="glue")
+    rig = ct.interconnect([finger, palm_arm_block(name="palm"), SHAKER, glue], inputs=VOLTS,
+                          outputs=fout + names("handle_acc"), check_unused=False)
+    assert np.max(np.linalg.eigvals(rig.A).real) < 0
+    segs = [f"{s}_acc_{a}" for s in ("distal", "middle", "proximal") for a in "xyz"]
+    for f in (60.0, 250.0):
+        G = np.asarray(rig(2j * np.pi * f)).reshape(rig.noutputs, rig.ninputs)
+        ref = G @ drive_volts(f)
+        ref_seg = {nm: ref[fout.index(nm)] for nm in segs}
+        ref_hand = ref[len(fout):]
+        seg, hand = lockin_libcosim(built, f, DT, 0.5, grip)
+        h = np.array([hand[n] for n in names("handle_acc")])
+        assert np.linalg.norm(h - ref_hand) <= 0.02 * np.linalg.norm(ref_hand), (f, h, ref_hand)
+        for s in ("distal", "middle", "proximal"):
+            v = np.array([seg[f"{s}_acc_{a}"] for a in "xyz"])
+            vr = np.array([ref_seg[f"{s}_acc_{a}"] for a in "xyz"])
+            T, Tr = np.linalg.norm(v) / np.linalg.norm(h), np.linalg.norm(vr) / np.linalg.norm(ref_hand)
+            print(f"{f:g} Hz {s}: T_ssp {T:.5g}, T_direct {Tr:.5g}, rel {abs(T - Tr) / Tr:.3g}")
+            assert abs(T - Tr) <= 0.02 * Tr, (f, s, T, Tr)
