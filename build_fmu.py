@@ -7,7 +7,11 @@ it from the cache (``$FINGERVIB_CACHE``), and then builds ``FingerFE.fmu`` and, 
 installed, ``FingerFE_native.fmu``. The default preset is ``default``, the preset of
 ``fingervib run`` and of the README's results: the FMU contains the same ROMs as a run (a run's
 cache is reused); ``--preset coarse`` builds a quicker, coarser finger. The native FMUs carry a
-win64 DLL too when MinGW-w64 (``x86_64-w64-mingw32-gcc``) is on PATH (``--platforms``).
+win64 DLL too when MinGW-w64 (``x86_64-w64-mingw32-gcc``) is on PATH (``--platforms``). With the
+native FMU it builds the rig too (``--no-rig`` skips it): ``PalmArm.fmu``, ``Shaker.fmu``,
+``ShakerDrive.fmu`` and ``FingerRig.ssp`` (finger + palm/arm + shaker + excitation, the
+configuration's palm/arm and shaker, the coil voltages that move the palm-loaded handle at the
+configured velocity, ``--rig-freq``), which libcosim runs on its own.
 
 The builder itself is ``fmu_src.build`` (inside the package, so that installing fingervib never
 installs or imports this root script); only this script imports ``fingervib``.
@@ -60,6 +64,43 @@ def compute_rom(preset: str, config_path: Path | None = None) -> Path:
     return stack
 
 
+def rig_blocks(config_path: Path | None, rom_path: Path):
+    """``fmu_src.build.RigBlocks`` of the configuration (embedded default + ``config_path``):
+    its palm/arm (handle links along the FE model's axis → MCP direction, from the ROM stack)
+    and triaxial shaker, and the coil voltages that move the palm-loaded handle with the
+    configured velocity (amplitude, phase, direction) at a frequency."""
+    import cmath
+    import math
+
+    import numpy as np
+
+    from fingervib.config import load_config
+    from fmu_src.build import RigBlocks
+    from fmu_src.romdata import load_rom_stack
+    from lumped.interconnect import palm_arm_on_shaker
+    from lumped.palm_arm import (PALM_INPUTS, PALM_OUTPUTS, link_direction_from_point,
+                                 palm_arm_matrices)
+    from lumped.shaker import drive_phasors, triaxial_shaker_block
+
+    config = load_config(config_path)
+    levels = load_rom_stack(rom_path).provenance.get("levels", {})
+    points = [lv.get("palm_point_m") for lv in levels.values() if lv.get("palm_point_m")]
+    link = link_direction_from_point(points[0]) if points else (0.0, 1.0, 0.0)
+    shaker = triaxial_shaker_block(config.shaker)
+    rig = palm_arm_on_shaker(config.palm_arm, config.shaker, link)
+    ex = config.excitation
+    target = (ex.velocity_amplitude_m_per_s * cmath.exp(1j * math.radians(ex.phase_deg))
+              * np.asarray(ex.direction, dtype=float))
+
+    def drive_volts(freq_hz: float):
+        return drive_phasors(rig, 2 * math.pi * freq_hz, target,
+                             [f"shaker_voltage_{a}" for a in "xyz"], [f"handle_vel_{a}" for a in "xyz"])
+
+    return RigBlocks((*palm_arm_matrices(config.palm_arm, link), PALM_INPUTS, PALM_OUTPUTS),
+                     (shaker.A, shaker.B, shaker.C, shaker.D, list(shaker.input_labels),
+                      list(shaker.output_labels)), drive_volts)
+
+
 if __name__ == "__main__":
     sys.exit(main(prog="build_fmu.py", compute_rom=compute_rom, presets=PRESETS,
-                  default_preset=DEFAULT_PRESET))
+                  default_preset=DEFAULT_PRESET, rig_blocks=rig_blocks))

@@ -4,13 +4,19 @@ needed at run time). The command ``python build_fmu.py`` at the repository root 
 wrapper around :func:`main` (kept there because the design card names it).
 
     python build_fmu.py [--rom FILE.npz] [--preset coarse|default|fine] [--out DIR] [--native] [--fmi3]
-                        [--platforms linux64,win64]
+                        [--platforms linux64,win64] [--rig-freq HZ] [--rig-grip N] [--no-rig]
 
 ``--fmi3`` adds ``FingerFE_native_fmi3.fmu``, the native FMU as FMI 3.0 co-simulation.
 ``--platforms`` lists the platforms the native FMUs carry binaries for: this one always, win64
 cross-compiled with MinGW-w64 (``x86_64-w64-mingw32-gcc``). Without it every cross target
 whose compiler is on PATH is added; a missing cross compiler leaves that platform out with one
 line on stderr and never fails the build.
+
+With the native FMU, the root script also builds the rig (:func:`build_rig`): ``PalmArm.fmu``,
+``Shaker.fmu`` and ``ShakerDrive.fmu`` (``fmu_src.statespace_fmu``; the blocks' matrices and the
+coil voltages come from the root script, which may import ``lumped``: this package must not)
+and ``FingerRig.ssp`` (``fmu_src.ssp``), a sine at ``--rig-freq`` (default 100 Hz) at the
+configured handle velocity and the static grip ``--rig-grip``.
 
 Without ``--rom`` the root script computes the ROM stack of ``--preset`` with the application's
 stages (from the shipped preload states; reused from the cache when present), because only it
@@ -41,6 +47,9 @@ import shutil
 import sys
 import tempfile
 from pathlib import Path
+
+from dataclasses import dataclass
+from typing import Callable
 
 from .native_fmu import partial_file
 from .pythonfmu_shim import ShimBuildError, install_shim
@@ -150,15 +159,60 @@ def build_fmu(rom: str | Path | None = None, out: str | Path = ".", native: bool
     return Path(fmu)
 
 
+#: the rig SSP's communication step (= fingervib.cosim.DEFAULT_DT, the co-simulation check's)
+RIG_DT = 5e-5
+RIG_FREQ_HZ = 100.0
+
+
+@dataclass(frozen=True)
+class RigBlocks:
+    """What the rig needs from outside this package: the palm/arm's and the shaker's state
+    space, each ``(A, B, C, D, input_names, output_names)``, and ``drive_volts(freq_hz)`` ->
+    the three coil-voltage phasors (V) of the excitation."""
+    palm: tuple
+    shaker: tuple
+    drive_volts: Callable
+
+
+def build_rig(finger_fmu: str | Path, out: str | Path, rig: RigBlocks, freq_hz: float = RIG_FREQ_HZ,
+              grip_N: float | None = None, dt: float = RIG_DT, platforms=None) -> Path:
+    """``PalmArm.fmu``, ``Shaker.fmu``, ``ShakerDrive.fmu`` and ``FingerRig.ssp`` (finger +
+    palm/arm + shaker + excitation at ``freq_hz``, step ``dt``, static grip ``grip_N``, default
+    that of the finger FMU's default) into ``out``; returns the SSP's path."""
+    from fmpy import read_model_description
+
+    from .native_fmu import NativeBuildError
+    from .ssp import write_rig_ssp
+    from .statespace_fmu import build_palm_arm_fmu, build_shaker_drive_fmu, build_shaker_fmu
+    if not 0 < freq_hz < 0.5 / dt:
+        raise BuildError(f"rig frequency {freq_hz:g} Hz outside (0, {0.5 / dt:g}) Hz (Nyquist of the "
+                         f"{dt:g} s step)")
+    if grip_N is None:
+        md = read_model_description(str(finger_fmu))
+        grip_N = next(float(v.start) for v in md.modelVariables if v.name == "grip_force_N_static")
+    try:
+        palm = build_palm_arm_fmu(out, rig.palm[:4], rig.palm[4], rig.palm[5], platforms)
+        shaker = build_shaker_fmu(out, rig.shaker[:4], rig.shaker[4], rig.shaker[5], platforms)
+        drive = build_shaker_drive_fmu(out, freq_hz, rig.drive_volts(freq_hz), dt, platforms)
+    except NativeBuildError as exc:
+        raise BuildError(str(exc)) from exc
+    ssp = write_rig_ssp(out, finger_fmu, palm, shaker, drive, grip_N, dt)
+    print(f"built {palm.name}, {shaker.name}, {drive.name} and {ssp} (finger + palm/arm + shaker, "
+          f"coil voltages at {freq_hz:g} Hz, {grip_N:g} N, step {dt:g} s)")
+    return ssp
+
+
 def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=None,
-         presets: tuple[str, ...] = (), default_preset: str | None = None) -> int:
+         presets: tuple[str, ...] = (), default_preset: str | None = None, rig_blocks=None) -> int:
     """The ``build_fmu.py`` command: parse ``argv``, build, return the exit status.
 
     Without ``--native`` both FMUs are built (the native one when a C compiler is found), with
     ``--native`` the native one only. ``compute_rom(preset) -> Path``, when given (the root
     script passes the application's ROM stages; this package must not import them), provides
     the ROM stack when ``--rom`` is absent, for ``--preset`` (one of ``presets``) and the
-    ``--config`` overlay; without it the stack of ``fingervib run`` is used."""
+    ``--config`` overlay; without it the stack of ``fingervib run`` is used.
+    ``rig_blocks(config_path, rom_path) -> RigBlocks``, when given (the root script), has the
+    rig built beside the native FMU (:func:`build_rig`)."""
     parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0])
     rom_help = ("ROM stack .npz (default: computed for --preset, or reused from the cache)"
                 if compute_rom else f"ROM stack .npz (default: {default_rom_path()})")
@@ -182,6 +236,13 @@ def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=Non
                              f"{','.join(platform_names())} (this platform's is always built; "
                              f"default: every cross target whose compiler is on PATH; a missing "
                              f"cross compiler leaves its platform out with a message)")
+    if rig_blocks:
+        parser.add_argument("--rig-freq", type=float, default=RIG_FREQ_HZ, metavar="HZ",
+                            help=f"excitation frequency of FingerRig.ssp (default {RIG_FREQ_HZ:g})")
+        parser.add_argument("--rig-grip", type=float, default=None, metavar="N",
+                            help="static grip of FingerRig.ssp (default: the finger FMU's default)")
+        parser.add_argument("--no-rig", action="store_true",
+                            help="do not build the rig FMUs and FingerRig.ssp")
     args = parser.parse_args(argv)
     # SIGTERM as Ctrl-C: the same clean exit with one line (143 = 128 + 15)
     prev = signal.signal(signal.SIGTERM, _raise_terminated)
@@ -189,15 +250,20 @@ def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=Non
         rom = args.rom
         if rom is None and compute_rom is not None:
             rom = compute_rom(args.preset, args.config)
+        native = None
         if args.native:
-            build_native_fmu(rom, args.out, platforms=args.platforms)
+            native = build_native_fmu(rom, args.out, platforms=args.platforms)
         else:
             build_fmu(rom, args.out)
             from .native_fmu import c_compiler
             if c_compiler() is not None:
-                build_native_fmu(rom, args.out, platforms=args.platforms)
+                native = build_native_fmu(rom, args.out, platforms=args.platforms)
             else:
-                print("build_fmu: no C compiler (gcc): FingerFE_native.fmu not built", file=sys.stderr)
+                print("build_fmu: no C compiler (gcc): FingerFE_native.fmu, the rig FMUs and "
+                      "FingerRig.ssp not built", file=sys.stderr)
+        if native is not None and rig_blocks and not args.no_rig:
+            build_rig(native, args.out, rig_blocks(getattr(args, "config", None), _load_stack(rom)[0]),
+                      args.rig_freq, args.rig_grip, platforms=args.platforms)
         if args.fmi3:  # after the FMI 2 FMUs: the same ROM, a separate file
             build_native_fmu(rom, args.out, fmi_version=3, platforms=args.platforms)
     except BuildError as exc:

@@ -38,10 +38,13 @@ def test_root_build_fmu_computes_the_roms_it_needs(one_level, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     assert "computing (or reusing) the coarse ROM stack at 30 N" in r.stderr
     built = sorted(p.name for p in (tmp_path / "out").glob("*.fmu"))
-    want = ["FingerFE.fmu"] + (["FingerFE_native.fmu"] if shutil.which("gcc") else [])
+    # with gcc: the native FMU and the rig (PalmArm, Shaker, ShakerDrive FMUs, FingerRig.ssp)
+    rig = ["FingerFE_native.fmu", "PalmArm.fmu", "Shaker.fmu", "ShakerDrive.fmu"]
+    want = ["FingerFE.fmu"] + (rig if shutil.which("gcc") else [])
     assert built == sorted(want), (built, r.stdout)
     for name in built:
         assert validate_fmu(str(tmp_path / "out" / name)) == []
+    assert (tmp_path / "out" / "FingerRig.ssp").is_file() == bool(shutil.which("gcc"))
 
 
 @pytest.mark.slow

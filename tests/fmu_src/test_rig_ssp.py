@@ -182,7 +182,9 @@ def test_palm_fmu_validates_and_matches_the_zoh_of_lumped_palm_arm(built):
 def test_sine_source_fmu_gives_the_step_averages_of_sinehandle(built, tmp_path):
     from fingervib.cosim import SineHandle
     from fmpy import simulate_fmu
+    from fmpy.validation import validate_fmu
     src = statespace_fmu.build_sine_source_fmu(tmp_path, FREQ, PHASOR, DT)
+    assert validate_fmu(str(src)) == []
     r = simulate_fmu(str(src), stop_time=200 * DT, output_interval=DT)
     ref = SineHandle(FREQ, PHASOR)
     held = ref.block(0.0, DT, len(r))
@@ -353,3 +355,41 @@ def test_rig_ssp_stepped_sine_matches_the_direct_harmonic_solve(built):
             T, Tr = np.linalg.norm(v) / np.linalg.norm(h), np.linalg.norm(vr) / np.linalg.norm(ref_hand)
             print(f"{f:g} Hz {s}: T_ssp {T:.5g}, T_direct {Tr:.5g}, rel {abs(T - Tr) / Tr:.3g}")
             assert abs(T - Tr) <= 0.02 * Tr, (f, s, T, Tr)
+
+
+def test_build_fmu_py_writes_the_rig_and_libcosim_runs_it_at_the_configured_velocity(built, tmp_path):
+    """``python build_fmu.py --out DIR`` (the design card's entry point) writes the rig FMUs and
+    FingerRig.ssp beside the finger's; every FMU validates (fmpy; the rig's also ``fmutool
+    -check`` where fmu-manipulation-toolbox is installed: the test extra);
+    libcosim runs the SSP alone and the handle moves at the configured 10 mm/s per axis (the
+    drive is computed for the palm-loaded shaker, without the finger: within 5 %)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    from fmpy.validation import validate_fmu
+    from lumped.signals import whole_period_phasors
+    root = Path(__file__).resolve().parents[2]
+    out = tmp_path / "out"
+    env = dict(os.environ, PYTHONPATH=str(root), OPENBLAS_NUM_THREADS="1")
+    r = subprocess.run([sys.executable, str(root / "build_fmu.py"), "--rom", str(built["out"] / "syn.npz"),
+                        "--out", str(out), "--platforms", native_fmu.platform_folder(),
+                        "--rig-freq", "125"], capture_output=True, text=True, env=env, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    fmus = sorted(p.name for p in out.glob("*.fmu"))
+    assert fmus == ["FingerFE.fmu", "FingerFE_native.fmu", "PalmArm.fmu", "Shaker.fmu", "ShakerDrive.fmu"]
+    fmutool = shutil.which("fmutool")
+    for name in fmus:
+        assert validate_fmu(str(out / name)) == [], name
+        if fmutool and name not in ("FingerFE.fmu", "FingerFE_native.fmu"):  # those: test_fmu.py
+            c = subprocess.run([fmutool, "-input", str(out / name), "-check"], capture_output=True,
+                               text=True, timeout=120)
+            text = c.stdout + c.stderr
+            assert c.returncode == 0 and "compliant with FMI-2.0" in text, (name, text)
+            assert "No semantic error" in text and "ERROR" not in text, (name, text)
+    dt, f = 5e-5, 125.0
+    n_settle, n_win = 8000, 1600     # 0.4 s, then 10 whole periods
+    ys, names = run_libcosim(out / "FingerRig.ssp", dt, n_settle + n_win, ("shaker",))["shaker"]
+    t = dt * np.arange(1, n_settle + n_win + 1)[n_settle:]
+    v = whole_period_phasors(t, ys[n_settle:, [names.index(f"handle_vel_{a}") for a in "xyz"]], f)
+    assert np.all(np.abs(np.abs(v) - 0.010) <= 0.05 * 0.010), v
