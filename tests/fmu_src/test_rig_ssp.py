@@ -393,3 +393,66 @@ def test_build_fmu_py_writes_the_rig_and_libcosim_runs_it_at_the_configured_velo
     t = dt * np.arange(1, n_settle + n_win + 1)[n_settle:]
     v = whole_period_phasors(t, ys[n_settle:, [names.index(f"handle_vel_{a}") for a in "xyz"]], f)
     assert np.all(np.abs(np.abs(v) - 0.010) <= 0.05 * 0.010), v
+
+
+def _ecospy():
+    """ecospy, or a skip naming why not: its library needs Intel TBB (Debian ``libtbb12``),
+    without which the import fails with an OSError, not an ImportError."""
+    try:
+        import ecospy
+    except ImportError:
+        pytest.skip("ecospy is not installed (pip install ecospy==0.7.2)")
+    except OSError as exc:
+        pytest.skip(f"ecospy's library does not load ({exc}): apt-get install libtbb12")
+    return ecospy
+
+
+def run_ecospy(ssp_path, dt, n, names, parameter_set="static_grip"):
+    """The finger's ``names`` after each of n steps, ecospy (ecos) running the SSP on its own;
+    ecos applies a parameter set when it is named at init (the SSP's ``static_grip``)."""
+    ecospy = _ecospy()
+    sim = ecospy.EcosSimulation(step_size=dt, ssp_path=str(ssp_path))
+    try:
+        sim.init(parameter_set=parameter_set)
+        ys = np.empty((n, len(names)))
+        for k in range(n):
+            sim.step()
+            ys[k] = [sim.get_real(f"finger::{nm}") for nm in names]
+    finally:
+        sim.terminate()
+        sim.free()
+    return ys
+
+
+def test_rig_ssp_runs_in_ecospy_and_equals_fingervib_cosim(built):
+    """The same FingerRig.ssp in a second engine, ecos (ecospy 0.7.2), also equals
+    fingervib.cosim's Jacobi master within the issue's 1e-6 of scale."""
+    _ecospy()
+    pkg = rig_ssp(built, FREQ, DT)
+    r = rig_jacobi(built, FREQ, DT, N)
+    names = r.names["finger"]
+    ys = run_ecospy(pkg, DT, N, names)
+    err = scaled(ys, r.values["finger"][1:])
+    print(f"FingerRig.ssp in ecospy vs fingervib.cosim.simulate_jacobi: {err:.3g} of scale")
+    assert err <= 1e-6
+    assert ys[-1, names.index("grip_force_N")] == pytest.approx(GRIP, abs=0.1)  # the binding
+
+
+def test_pythonfmu_finger_in_libcosim_and_ecospy_equals_fingervib_cosim(built, tmp_path):
+    """FingerFE.fmu (pythonfmu, behind its C guard) in place of the native finger in
+    FingerOnHandle.ssp: libcosim and ecos run it in this process (which has libpython, numpy
+    and scipy: what the FMU needs) and equal fingervib.cosim (Jacobi) over fmpy on the same FMU."""
+    from fingervib.cosim import FingerFmu, SineHandle, simulate
+    from fmu_src import build as fmu_build
+    finger = fmu_build.build_fmu(built["out"] / "syn.npz", tmp_path)
+    src = statespace_fmu.build_sine_source_fmu(tmp_path / "src", FREQ, PHASOR, DT)
+    pkg = ssp.write_handle_ssp(tmp_path / "ssp", finger, built["palm"], src, GRIP, DT)
+    n = N // 2
+    with FingerFmu(finger) as f:
+        r = simulate(f, SineHandle(FREQ, PHASOR), n * DT, DT, {"grip_force_N_static": GRIP},
+                     palm=palm_arm_block(), coupling="jacobi")
+    ys, names = run_libcosim(pkg, DT, n)["finger"]
+    ref = r.y[1:, [r.outputs.index(nm) for nm in names]]
+    assert scaled(ys, ref) <= 1e-6
+    ye = run_ecospy(pkg, DT, n, names)
+    assert scaled(ye, ref) <= 1e-6
