@@ -214,6 +214,74 @@ def test_cosim_matches_monolithic_direct(fe, direct, fmu_path):
                       + np.abs(Tc - Tb))
 
 
+def test_rig_ssp_in_libcosim_matches_the_monolithic_direct_solve(fe, direct, tmp_path):
+    """FingerRig.ssp (the FE finger's native FMU + palm/arm + shaker + coil-voltage excitation,
+    fmu_src.ssp) stepped-sine in libcosim alone against the monolithic FE direct solve (finger
+    + palm in one FE system, prescribed handle motion) under the handle acceleration the
+    shaker produced, h: T_ssp = |segment acc| / |h| against |H_direct h| / |h| (eq. 7's T for
+    the excitation h), within the co-simulation check's tolerance: 2 % where |T| >= 2 % of the
+    curve's peak (the peak from the python-control assembly over 10-5000 Hz; the check takes it
+    from the sweep), and everywhere the ROM's %-of-peak error plus the coupling's own
+    (measured against the interconnected ROM under the same voltages). Step 12.5 us: libcosim
+    exchanges once per step (Jacobi), which at 50 us puts the proximal and middle curves 2-3 %
+    off at 25-150 Hz (measured; first order in the step, fmu_src.ssp)."""
+    pytest.importorskip("libcosimpy")
+    import shutil
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc is not installed")
+    from fmu_src import native_fmu, ssp, statespace_fmu
+    from lumped.interconnect import palm_arm_on_shaker
+    from lumped.palm_arm import PALM_INPUTS, PALM_OUTPUTS, link_direction_from_point, palm_arm_matrices
+    from lumped.shaker import drive_phasors, triaxial_shaker_block
+    from lumped.signals import whole_period_window
+    from tests.fmu_src.libcosim_run import rig_lockin
+    cfg, _, _, rom = fe
+    link = link_direction_from_point(rom.meta["palm_point_m"])
+    stack = romdata.load_rom_stack(st_rom.rom_stack_file({GRIP: rom}, tmp_path / "stack.npz"))
+    host = native_fmu.platform_folder()
+    finger = native_fmu.build_native_fmu(stack, tmp_path, platforms=host)
+    palm = statespace_fmu.build_palm_arm_fmu(tmp_path, palm_arm_matrices(cfg.palm_arm, link),
+                                             PALM_INPUTS, PALM_OUTPUTS, platforms=host)
+    sh = triaxial_shaker_block(cfg.shaker)
+    shaker = statespace_fmu.build_shaker_fmu(tmp_path, (sh.A, sh.B, sh.C, sh.D), list(sh.input_labels),
+                                             list(sh.output_labels), platforms=host)
+    loaded = palm_arm_on_shaker(cfg.palm_arm, cfg.shaker, link)
+    e = np.asarray(cfg.excitation.direction, complex)
+    volts, accs = [f"shaker_voltage_{a}" for a in "xyz"], [f"handle_acc_{a}" for a in "xyz"]
+    # the interconnected ROM (+ palm + shaker, python-control) under the same voltages: the
+    # co-simulation's own reference, and the curves' peaks
+    asm = sm.assembled_statespace(rom, cfg, shaker=True, link_direction=link)
+    Gp = sm.transmissibility_channels(sm.assembled_statespace(rom, cfg, link_direction=link),
+                                      np.geomspace(10.0, 5000.0, 400))
+    peaks = {s: float(transmissibility(Gp[:, 3 * i:3 * i + 3, :], e).max())
+             for i, s in enumerate(geometry.SEGMENTS)}
+    k_direct = list(direct.freqs_Hz).index
+    worst = {}
+    for f in COSIM_FREQS:
+        w = 2 * np.pi * f
+        V = drive_phasors(loaded, w, e / (1j * w), volts, [f"handle_vel_{a}" for a in "xyz"])
+        _, n_win, dt = whole_period_window(f, 12.5e-6, 4, 0.02)
+        n_settle = int(np.ceil(0.25 / (n_win * dt))) * n_win
+        drive = statespace_fmu.build_shaker_drive_fmu(tmp_path / f"d{f:g}", f, V, dt, platforms=host)
+        pkg = ssp.write_rig_ssp(tmp_path / f"r{f:g}", finger, palm, shaker, drive, GRIP, dt)
+        seg, hand = rig_lockin(pkg, f, dt, n_settle, n_win)
+        h = np.array([hand[a] for a in accs])
+        assert abs(np.linalg.norm(h) / np.linalg.norm(e) - 1) <= 0.02   # the drive did its job
+        Ga = np.asarray(asm(1j * w)).reshape(asm.noutputs, asm.ninputs) @ V
+        hb = Ga[[asm.output_labels.index(a) for a in accs]]
+        for s in geometry.SEGMENTS:
+            v = np.array([seg[f"{s}_acc_{a}"] for a in "xyz"])
+            Td = np.linalg.norm(direct.point(s)[k_direct(f)] @ h) / np.linalg.norm(h)
+            vb = Ga[[asm.output_labels.index(f"{s}_acc_{a}") for a in "xyz"]]
+            T, Tb = np.linalg.norm(v) / np.linalg.norm(h), np.linalg.norm(vb) / np.linalg.norm(hb)
+            worst[(f, s)] = abs(T - Td) / Td
+            if Td >= 0.02 * peaks[s]:
+                assert abs(T - Td) <= 0.02 * Td, (f, s, T, Td)
+            assert abs(T - Td) <= 0.01 * rom.error_pct["10_1000Hz"] * 1.25 * peaks[s] + abs(T - Tb), (f, s)
+    print("FingerRig.ssp (FE ROM) in libcosim vs the monolithic direct solve, |dT|/T:",
+          {f"{f:g} {s}": round(float(v), 4) for (f, s), v in worst.items()})
+
+
 def test_channel_responses_equal_python_controls_evaluation():
     """The eigendecomposition behind the Bode PNG against python-control's own evaluation of
     the SISO channels (a random stable 60-state system), to 1e-10 of the largest value."""

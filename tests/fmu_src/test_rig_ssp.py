@@ -26,11 +26,7 @@ from lumped.shaker import triaxial_shaker_block
 from tests.fmu_src.synthetic_rom import write_synthetic_stack
 
 libcosimpy = pytest.importorskip("libcosimpy")
-from libcosimpy.CosimEnums import CosimVariableCausality  # noqa: E402
-from libcosimpy.CosimLogging import CosimLogLevel  # noqa: E402
-from libcosimpy.CosimExecution import CosimExecution  # noqa: E402
-from libcosimpy.CosimLogging import log_output_level  # noqa: E402
-from libcosimpy.CosimObserver import CosimObserver  # noqa: E402
+from tests.fmu_src.libcosim_run import rig_lockin, run_libcosim  # noqa: E402
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed")
 DT = 5e-5
@@ -80,26 +76,6 @@ def rig_ssp(built, freq_hz, dt, grip=GRIP):
                                                   drive_volts(freq_hz), dt)
     return ssp.write_rig_ssp(built["out"] / f"rig_{tag}", built["finger"], built["palm"],
                              built["shaker"], drive, grip, dt)
-
-
-def run_libcosim(ssp_path, dt, n, elements=("finger",)):
-    """{element: (outputs after each of n steps (n, p), their names)}, libcosim on its own."""
-    log_output_level(CosimLogLevel.WARNING)
-    ex = CosimExecution.from_ssp_file(str(ssp_path), step_size=int(round(dt * 1e9)))  # ns
-    obs = CosimObserver.create_last_value()
-    ex.add_observer(obs)
-    idx, refs, names = {}, {}, {}
-    for e in elements:
-        idx[e] = ex.slave_index_from_instance_name(e)
-        outs = [v for v in ex.slave_variables(idx[e])
-                if CosimVariableCausality(v.causality) == CosimVariableCausality.OUTPUT]
-        refs[e], names[e] = [v.reference for v in outs], [v.name.decode() for v in outs]
-    ys = {e: np.empty((n, len(refs[e]))) for e in elements}
-    for k in range(n):
-        assert ex.step()
-        for e in elements:
-            ys[e][k] = obs.last_real_values(idx[e], refs[e])
-    return {e: (ys[e], names[e]) for e in elements}
 
 
 def jacobi_fmpy(finger_fmu, dt, n):
@@ -307,19 +283,12 @@ def test_rig_ssp_with_shaker_runs_in_libcosimpy_and_equals_fingervib_cosim(built
 
 
 def lockin_libcosim(built, freq_hz, dt_max, settle_s, grip):
-    """Stepped sine on FingerRig.ssp in libcosim: phasors of the finger's segment accelerations
-    and the shaker's handle acceleration over a whole-period window after ``settle_s``."""
-    from lumped.signals import whole_period_phasors, whole_period_window
+    """Stepped sine on FingerRig.ssp in libcosim: phasors of the finger's outputs and the
+    shaker's over a whole-period window after ``settle_s``."""
+    from lumped.signals import whole_period_window
     _, n_win, dt = whole_period_window(freq_hz, dt_max, 4, 0.02)
     n_settle = int(np.ceil(settle_s / (n_win * dt))) * n_win
-    pkg = rig_ssp(built, freq_hz, dt, grip)
-    n = n_settle + n_win
-    t = dt * np.arange(1, n + 1)[n_settle:]
-    runs = run_libcosim(pkg, dt, n, ("finger", "shaker"))
-    (yf, fnames), (ysh, snames) = runs["finger"], runs["shaker"]
-    seg = whole_period_phasors(t, yf[n_settle:], freq_hz)
-    hand = whole_period_phasors(t, ysh[n_settle:], freq_hz)
-    return (dict(zip(fnames, seg)), dict(zip(snames, hand)))
+    return rig_lockin(rig_ssp(built, freq_hz, dt, grip), freq_hz, dt, n_settle, n_win)
 
 
 def test_rig_ssp_stepped_sine_matches_the_direct_harmonic_solve(built):
