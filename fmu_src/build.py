@@ -4,7 +4,8 @@ needed at run time). The command ``python build_fmu.py`` at the repository root 
 wrapper around :func:`main` (kept there because the design card names it).
 
     python build_fmu.py [--rom FILE.npz] [--preset coarse|default|fine] [--out DIR] [--native] [--fmi3]
-                        [--platforms linux64,win64] [--rig-freq HZ] [--rig-grip N] [--no-rig]
+                        [--platforms linux64,win64] [--rig-freq HZ] [--rig-grip N] [--rig-dt S]
+                        [--no-rig]
 
 ``--fmi3`` adds ``FingerFE_native_fmi3.fmu``, the native FMU as FMI 3.0 co-simulation.
 ``--platforms`` lists the platforms the native FMUs carry binaries for: this one always, win64
@@ -16,7 +17,7 @@ With the native FMU, the root script also builds the rig (:func:`build_rig`): ``
 ``Shaker.fmu`` and ``ShakerDrive.fmu`` (``fmu_src.statespace_fmu``; the blocks' matrices and the
 coil voltages come from the root script, which may import ``lumped``: this package must not)
 and ``FingerRig.ssp`` (``fmu_src.ssp``), a sine at ``--rig-freq`` (default 100 Hz) at the
-configured handle velocity and the static grip ``--rig-grip``.
+configured handle velocity, the static grip ``--rig-grip`` and the step ``--rig-dt`` (``RIG_DT``).
 
 Without ``--rom`` the root script computes the ROM stack of ``--preset`` with the application's
 stages (from the shipped preload states; reused from the cache when present), because only it
@@ -159,8 +160,10 @@ def build_fmu(rom: str | Path | None = None, out: str | Path = ".", native: bool
     return Path(fmu)
 
 
-#: the rig SSP's communication step (= fingervib.cosim.DEFAULT_DT, the co-simulation check's)
-RIG_DT = 5e-5
+#: the rig SSP's communication step: libcosim exchanges once per step (Jacobi), which at the
+#: co-simulation check's 50 us puts T 2-3 % off the FE direct solve at 25-150 Hz; at 12.5 us
+#: within 0.8 % (tests/fingervib/test_system_model.py), at ~80 000 steps/s in libcosim
+RIG_DT = 1.25e-5
 RIG_FREQ_HZ = 100.0
 
 
@@ -239,6 +242,8 @@ def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=Non
     if rig_blocks:
         parser.add_argument("--rig-freq", type=float, default=RIG_FREQ_HZ, metavar="HZ",
                             help=f"excitation frequency of FingerRig.ssp (default {RIG_FREQ_HZ:g})")
+        parser.add_argument("--rig-dt", type=float, default=RIG_DT, metavar="S",
+                            help=f"communication step of FingerRig.ssp (default {RIG_DT:g} s)")
         parser.add_argument("--rig-grip", type=float, default=None, metavar="N",
                             help="static grip of FingerRig.ssp (default: the finger FMU's default)")
         parser.add_argument("--no-rig", action="store_true",
@@ -263,7 +268,7 @@ def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=Non
                       "FingerRig.ssp not built", file=sys.stderr)
         if native is not None and rig_blocks and not args.no_rig:
             build_rig(native, args.out, rig_blocks(getattr(args, "config", None), _load_stack(rom)[0]),
-                      args.rig_freq, args.rig_grip, platforms=args.platforms)
+                      args.rig_freq, args.rig_grip, args.rig_dt, platforms=args.platforms)
         if args.fmi3:  # after the FMI 2 FMUs: the same ROM, a separate file
             build_native_fmu(rom, args.out, fmi_version=3, platforms=args.platforms)
     except BuildError as exc:

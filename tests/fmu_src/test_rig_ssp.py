@@ -356,8 +356,9 @@ def test_build_fmu_py_writes_the_rig_and_libcosim_runs_it_at_the_configured_velo
             text = c.stdout + c.stderr
             assert c.returncode == 0 and "compliant with FMI-2.0" in text, (name, text)
             assert "No semantic error" in text and "ERROR" not in text, (name, text)
-    dt, f = 5e-5, 125.0
-    n_settle, n_win = 8000, 1600     # 0.4 s, then 10 whole periods
+    from fmu_src.build import RIG_DT
+    dt, f = RIG_DT, 125.0
+    n_settle, n_win = 16000, 6400    # 0.2 s, then 10 whole periods
     ys, names = run_libcosim(out / "FingerRig.ssp", dt, n_settle + n_win, ("shaker",))["shaker"]
     t = dt * np.arange(1, n_settle + n_win + 1)[n_settle:]
     v = whole_period_phasors(t, ys[n_settle:, [names.index(f"handle_vel_{a}") for a in "xyz"]], f)
