@@ -162,7 +162,8 @@ def build_fmu(rom: str | Path | None = None, out: str | Path = ".", native: bool
 
 #: the rig SSP's communication step: libcosim exchanges once per step (Jacobi), which at the
 #: co-simulation check's 50 us puts T 2-3 % off the FE direct solve at 25-150 Hz; at 12.5 us
-#: within 0.8 % (tests/fingervib/test_system_model.py), at ~80 000 steps/s in libcosim
+#: within 0.8 % (tests/fingervib/test_system_model.py); libcosim ran the coarse FE finger's rig at
+#: ~16 000 steps/s here (0.2x real time at 12.5 us, 2 cores shared with other jobs)
 RIG_DT = 1.25e-5
 RIG_FREQ_HZ = 100.0
 
