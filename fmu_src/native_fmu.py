@@ -32,8 +32,8 @@ What this module does (``build_native_fmu``):
    it imports only KERNEL32.dll and msvcrt.dll, present on every Windows. Why MinGW and not zig
    (``ziglang`` on PyPI): it is GCC 12.2 like the linux64 build, so both binaries run the same
    optimiser on the same source and give the same floating-point results (tests compare them
-   under Wine), and it is a ~25 s apt install (56 MB, gcc-mingw-w64-x86-64-win32); zig's clang is the way to darwin and linux aarch64,
-   not done yet. A missing cross compiler never fails the build: that platform is left out with
+   under Wine), and it is a ~25 s apt install (56 MB, gcc-mingw-w64-x86-64-win32); darwin and linux aarch64 come
+   from zig's clang instead (``TARGETS``), asked for by name. A missing cross compiler never fails the build: that platform is left out with
    a one-line message naming the compiler.
 
 FMI 3.0 (``fmi_version=3``): ``native/fingerfe_native3.c`` includes ``fingerfe_native.c`` (its
@@ -362,21 +362,66 @@ def c_compiler() -> str | None:
 @dataclass(frozen=True)
 class Target:
     """A platform the native FMUs can carry a binary for."""
-    name: str                     # FMI 2 platform folder (binaries/<name>/)
+    name: str                     # the platform's name here; FMI 2 platform folder (binaries/<name>/)
     fmi3: str                     # FMI 3 platform tuple (binaries/<fmi3>/)
     suffix: str                   # shared-library file suffix
-    compilers: tuple[str, ...]    # the compiler, first found on PATH
+    compilers: tuple[str, ...]    # the compiler, first found on PATH (none: zig, from PyPI)
     install: str                  # how to get it (the message when it is missing)
     flags: tuple[str, ...] = ()   # added to CFLAGS
+    zig: tuple[str, ...] = ()     # zig cc target triples (two: an FMI 2 universal Mach-O)
+    fmi2: bool = True             # FMI 2.0 defines a platform folder for it
+    auto: bool = True             # built when no --platforms are given and its compiler is found
 
 
+ZIG_INSTALL = "pip install ziglang"
 #: Cross targets (the host's own binary is always built, with ``c_compiler``). win64: MinGW-w64
 #: GCC (module docstring); -static-libgcc so that the DLL needs no libgcc_s_seh-1.dll, -s
 #: (stripped) because MinGW leaves its static runtime's symbols in (240 KB instead of 60 KB).
+#: darwin and linux aarch64: zig's clang (``ziglang`` on PyPI, ``python -m ziglang cc``), with
+#: its own macOS and glibc stubs, asked for by name only (``auto=False``: a zig build of a
+#: target takes ~3 s with zig's cache warm and ~40 s cold, which every FMU built by the test
+#: suite would pay). FMI 2.0 defines ``darwin64`` but no aarch64 folder: its ``darwin64`` library
+#: is a universal Mach-O (x86_64 + arm64, joined by :func:`fat_macho`), and linux aarch64 is
+#: carried by the FMI 3 FMU only (``aarch64-linux``); FMI 3 has ``x86_64-darwin`` and
+#: ``aarch64-darwin`` apart.
 TARGETS = {
     "win64": Target("win64", "x86_64-windows", ".dll", ("x86_64-w64-mingw32-gcc",),
                     "apt-get install gcc-mingw-w64-x86-64", ("-static-libgcc", "-s")),
+    "darwin64": Target("darwin64", "x86_64-darwin", ".dylib", (), ZIG_INSTALL, ("-s",),
+                       zig=("x86_64-macos", "aarch64-macos"), auto=False),
+    "aarch64-darwin": Target("aarch64-darwin", "aarch64-darwin", ".dylib", (), ZIG_INSTALL, ("-s",),
+                             zig=("aarch64-macos",), fmi2=False, auto=False),
+    "aarch64-linux": Target("aarch64-linux", "aarch64-linux", ".so", (), ZIG_INSTALL, ("-s",),
+                            zig=("aarch64-linux-gnu",), fmi2=False, auto=False),
 }
+
+
+def zig_cc() -> tuple[str, ...] | None:
+    """The command of zig's C compiler from the ``ziglang`` package, or None."""
+    import importlib.util
+    return (sys.executable, "-m", "ziglang", "cc") if importlib.util.find_spec("ziglang") else None
+
+
+#: Mach-O CPU types (mach/machine.h) of the slices :func:`fat_macho` joins
+_MACHO_CPU = {0x01000007: "x86_64", 0x0100000C: "arm64"}
+
+
+def fat_macho(slices: list[bytes]) -> bytes:
+    """A universal (fat) Mach-O file of 64-bit Mach-O ``slices``, as ``lipo -create`` writes one:
+    a big-endian header (magic 0xCAFEBABE, count), one (cputype, cpusubtype, offset, size,
+    align) record per slice, each slice at a 2^14-byte boundary (the arm64 page size)."""
+    align = 14
+    recs, body, offset = [], b"", 4096
+    for sl in slices:
+        magic, cpu, sub = struct.unpack_from("<III", sl, 0)
+        if magic != 0xFEEDFACF or cpu not in _MACHO_CPU:
+            raise NativeBuildError(f"not a 64-bit x86_64/arm64 Mach-O slice (magic {magic:#x}, cpu {cpu:#x})")
+        offset = -(-offset // (1 << align)) * (1 << align)
+        recs.append(struct.pack(">5I", cpu, sub, offset, len(sl), align))
+        body += b"\0" * (offset - 4096 - len(body)) + sl
+        offset += len(sl)
+    head = struct.pack(">2I", 0xCAFEBABE, len(slices)) + b"".join(recs)
+    return head + b"\0" * (4096 - len(head)) + body
 
 
 def host_target() -> Target:
@@ -387,10 +432,12 @@ def host_target() -> Target:
     return Target(plat, platform_folder(3), suffix, ("gcc", "cc"), "install gcc")
 
 
-def target_compiler(target: Target) -> str | None:
-    """Path of ``target``'s C compiler, or None."""
+def target_compiler(target: Target):
+    """``target``'s C compiler: a path, or for zig targets the command (a tuple); None if absent."""
     if target.name == platform_folder():
         return c_compiler()
+    if target.zig:
+        return zig_cc()
     return next((p for p in map(shutil.which, target.compilers) if p), None)
 
 
@@ -420,7 +467,8 @@ def select_targets(platforms=None, say=None) -> list[tuple[Target, str]]:
     host = host_target()
     if isinstance(platforms, str):
         platforms = [p for p in platforms.split(",") if p.strip()]
-    names = [p.strip() for p in platforms] if platforms is not None else list(TARGETS)
+    names = ([p.strip() for p in platforms] if platforms is not None
+             else [n for n, t in TARGETS.items() if t.auto])
     unknown = [n for n in names if n != host.name and n not in TARGETS]
     if unknown:
         raise NativeBuildError(f"unknown platform(s) {', '.join(unknown)}: choose from "
@@ -431,18 +479,32 @@ def select_targets(platforms=None, say=None) -> list[tuple[Target, str]]:
             continue
         cc = target_compiler(TARGETS[n])
         if cc is None:
-            say(f"native FMU: no {n} binary: cross compiler {TARGETS[n].compilers[0]} not found "
-                f"on PATH ({TARGETS[n].install}); built without it")
+            what = "zig (the ziglang package)" if TARGETS[n].zig else f"{TARGETS[n].compilers[0]} on PATH"
+            say(f"native FMU: no {n} binary: cross compiler {what} not found "
+                f"({TARGETS[n].install}); built without it")
         else:
             chosen.append((TARGETS[n], cc))
     return chosen
 
 
-def compile_c(src: Path, lib: Path, cc: str, includes, extra=(), target: Target | None = None) -> Path:
-    """``cc CFLAGS [target flags] [extra] -I... src -o lib -lm``; a failure or any warning is a
-    NativeBuildError (warnings are bugs in these sources, on every platform)."""
+def compile_c(src: Path, lib: Path, cc, includes, extra=(), target: Target | None = None,
+              triples=None) -> Path:
+    """``cc CFLAGS [target flags] [-target triple] [extra] -I... src -o lib -lm``; a failure or
+    any warning is a NativeBuildError (warnings are bugs in these sources, on every platform).
+    ``cc``: a path or a command (zig's); ``triples``: the zig target triples (default the
+    target's), two of them compiled apart and joined into a universal Mach-O."""
+    triples = list(target.zig if (triples is None and target is not None) else (triples or ()))
+    if len(triples) > 1:
+        slices = []
+        for t in triples:
+            part = lib.with_name(f"{lib.stem}.{t}{lib.suffix}")
+            slices.append(compile_c(src, part, cc, includes, extra, target, [t]).read_bytes())
+            part.unlink()
+        lib.write_bytes(fat_macho(slices))
+        return lib
     flags = target.flags if target else ()
-    cmd = [cc, *CFLAGS, *flags, *extra]
+    cmd = [*([cc] if isinstance(cc, (str, Path)) else cc), *CFLAGS, *flags,
+           *(["-target", triples[0]] if triples else []), *extra]
     for d in includes:
         cmd += ["-I", str(d)]
     cmd += [str(src), "-o", str(lib), "-lm"]
@@ -470,9 +532,10 @@ def compile_library(out_dir: Path, cc: str | None = None, fmi_version: int = 2,
     lib = out_dir / f"{MODEL_IDENTIFIER}{target.suffix}"
     if fmi_version == 3:
         # hidden by default: only the fmi3* functions (FMI3_Export) leave the library, not the
-        # wrapped fmi2 ones (on Windows only the dllexport ones are exported anyway)
+        # wrapped fmi2 ones (on Windows only the dllexport ones are exported anyway); one
+        # architecture per FMI 3 folder (darwin64's first triple: x86_64-darwin)
         return compile_c(C_SOURCE3, lib, cc, [fmi_headers_dir(), fmi3_headers_dir()],
-                         ["-fvisibility=hidden"], target)
+                         ["-fvisibility=hidden"], target, list(target.zig[:1]))
     return compile_c(C_SOURCE, lib, cc, [fmi_headers_dir()], (), target)
 
 
@@ -524,6 +587,10 @@ def build_native_fmu(stack: RomStack, out: str | Path, cc: str | None = None, fm
     with tempfile.TemporaryDirectory(prefix="fingerfe_native_") as tmp:
         libs = []
         for i, (target, tcc) in enumerate(targets):
+            if fmi_version == 2 and not target.fmi2:
+                _say_once(f"native FMU: no {target.name} binary in the FMI 2 FMU (FMI 2.0 has no "
+                          f"platform folder for it; the FMI 3 FMU carries it: --fmi3)")
+                continue
             d = Path(tmp) / target.name
             d.mkdir()
             lib = compile_library(d, cc if i == 0 and cc else tcc, fmi_version, target)

@@ -139,7 +139,8 @@ def build_statespace_fmu(out, identifier: str, A, B, C, D, inputs: list[Signal],
     out.mkdir(parents=True, exist_ok=True)
     fmu = out / f"{identifier}.fmu"
     libs = [(f"binaries/{target.name}/{identifier}{target.suffix}",
-             _library(target, cc if i == 0 else tcc)) for i, (target, tcc) in enumerate(targets)]
+             _library(target, cc if i == 0 else tcc)) for i, (target, tcc) in enumerate(targets)
+            if target.fmi2]  # FMI 2.0 only: no aarch64 folder (native_fmu.TARGETS)
     part = fmu.with_name(fmu.name + ".part")
     with zipfile.ZipFile(part, "w", zipfile.ZIP_DEFLATED) as z:
         zip_put(z, "modelDescription.xml", md)

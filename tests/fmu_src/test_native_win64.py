@@ -136,7 +136,7 @@ def test_a_missing_cross_compiler_leaves_win64_out_with_one_line(stack_path, tmp
 
 def test_unknown_platform_is_a_usage_error(stack_path, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
-        build_fmu.main(["--rom", str(stack_path), "--out", str(tmp_path), "--native", "--platforms", "darwin64"])
+        build_fmu.main(["--rom", str(stack_path), "--out", str(tmp_path), "--native", "--platforms", "sparc64"])
     assert exc.value.code == 2 and "choose from" in capsys.readouterr().err
     assert not list(tmp_path.glob("*.fmu"))
 
