@@ -227,3 +227,38 @@ def test_only_fmi3_functions_are_exported(fmus, tmp_path):
     syms = [line.split()[-1] for line in r.stdout.splitlines() if line.split()[-2:-1] == ["T"]]
     assert "fmi3DoStep" in syms and "fmi3InstantiateCoSimulation" in syms
     assert [s for s in syms if not s.startswith("fmi3")] == []
+
+
+def test_ecospy_runs_the_fmi3_fmu_as_fmpy_runs_the_fmi2_one(fmus):
+    """A second FMI 3 host: ecos (ecospy 0.7.2) steps the FMI 3 FMU with the same inputs and
+    grip as fmpy steps the FMI 2 one, to 1e-12 of each output's scale. ecospy's library needs
+    Intel TBB (libtbb12): without it the import is an OSError, and the test skips."""
+    try:
+        import ecospy
+    except ImportError:
+        pytest.skip("ecospy is not installed (pip install ecospy==0.7.2)")
+    except OSError as exc:
+        pytest.skip(f"ecospy's library does not load ({exc}): apt-get install libtbb12")
+    md = read_model_description(str(fmus[1]))
+    ins = [v.name for v in md.modelVariables if v.causality == "input"]
+    outs = [v.name for v in md.modelVariables if v.causality == "output"]
+    n, grip = 300, 22.0
+    us = np.random.default_rng(5).standard_normal((n, len(ins)))
+    ref = run2(fmus[0], grip, us, np.full(n, DT))
+    structure = ecospy.EcosSimulationStructure()
+    structure.add_model("finger", str(fmus[1]))
+    structure.add_parameter_set("grip", {"finger::grip_force_N_static": grip})
+    sim = ecospy.EcosSimulation(structure=structure, step_size=DT)
+    try:
+        sim.init(parameter_set="grip")
+        ys = np.empty((n, len(outs)))
+        for k in range(n):
+            for name, u in zip(ins, us[k]):
+                sim.set_real(f"finger::{name}", float(u))
+            sim.step()
+            ys[k] = [sim.get_real(f"finger::{o}") for o in outs]
+    finally:
+        sim.terminate()
+        sim.free()
+    scale = np.abs(ref).max(axis=0)
+    assert float((np.abs(ys - ref) / np.where(scale > 0, scale, 1.0)).max()) <= 1e-12
