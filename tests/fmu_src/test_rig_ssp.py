@@ -113,6 +113,18 @@ def jacobi_fmpy(finger_fmu, dt, n):
         return np.array(out), list(f.outputs)
 
 
+def fmutool_check(fmu):
+    """``fmutool -check`` (fmu-manipulation-toolbox, the test extra) accepts the FMI 2.0 FMU;
+    nothing where fmutool is not installed (test_fmu.py says so with a skip)."""
+    import subprocess
+    exe = shutil.which("fmutool")
+    if exe:
+        r = subprocess.run([exe, "-input", str(fmu), "-check"], capture_output=True, text=True, timeout=120)
+        text = r.stdout + r.stderr
+        assert r.returncode == 0 and "compliant with FMI-2.0" in text, (fmu, text)
+        assert "No semantic error" in text and "ERROR" not in text, (fmu, text)
+
+
 def scaled(y, ref):
     """max |y - ref| relative to each output's largest |ref| (an output that is 0 throughout, such
     as the palm's handle force along the handle axis, must then be 0 to within that number)"""
@@ -161,6 +173,7 @@ def test_sine_source_fmu_gives_the_step_averages_of_sinehandle(built, tmp_path):
     from fmpy.validation import validate_fmu
     src = statespace_fmu.build_sine_source_fmu(tmp_path, FREQ, PHASOR, DT)
     assert validate_fmu(str(src)) == []
+    fmutool_check(src)
     r = simulate_fmu(str(src), stop_time=200 * DT, output_interval=DT)
     ref = SineHandle(FREQ, PHASOR)
     held = ref.block(0.0, DT, len(r))
@@ -347,15 +360,10 @@ def test_build_fmu_py_writes_the_rig_and_libcosim_runs_it_at_the_configured_velo
     assert r.returncode == 0, r.stderr[-3000:]
     fmus = sorted(p.name for p in out.glob("*.fmu"))
     assert fmus == ["FingerFE.fmu", "FingerFE_native.fmu", "PalmArm.fmu", "Shaker.fmu", "ShakerDrive.fmu"]
-    fmutool = shutil.which("fmutool")
     for name in fmus:
         assert validate_fmu(str(out / name)) == [], name
-        if fmutool and name not in ("FingerFE.fmu", "FingerFE_native.fmu"):  # those: test_fmu.py
-            c = subprocess.run([fmutool, "-input", str(out / name), "-check"], capture_output=True,
-                               text=True, timeout=120)
-            text = c.stdout + c.stderr
-            assert c.returncode == 0 and "compliant with FMI-2.0" in text, (name, text)
-            assert "No semantic error" in text and "ERROR" not in text, (name, text)
+        if name not in ("FingerFE.fmu", "FingerFE_native.fmu"):  # those: test_fmu.py
+            fmutool_check(out / name)
     from fmu_src.build import RIG_DT
     dt, f = RIG_DT, 125.0
     n_settle, n_win = 16000, 6400    # 0.2 s, then 10 whole periods
