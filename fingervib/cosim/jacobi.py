@@ -94,6 +94,68 @@ def _endpoints(elements: dict, connections):
     return out
 
 
+class JacobiRun:
+    """One Jacobi master run (module docstring), initialised at construction and advanced
+    block by block (:meth:`advance`); :func:`simulate_jacobi` documents the arguments. Source
+    blocks are requested in time order, one value per step, as ``HandleSource`` requires."""
+
+    def __init__(self, fmu: FingerFmu, source: HandleSource, dt: float,
+                 parameters: Mapping[str, float] | None = None, blocks: Mapping | None = None,
+                 connections=None, source_element: str = "drive"):
+        from fmu_src.ssp import rig_connections
+        if not dt > 0:
+            raise ValueError("communication step must be > 0")
+        self.fmu, self.source, self.dt, self.src = fmu, source, float(dt), source_element
+        self.blocks = {name: ZohBlock(sys) for name, sys in (blocks or {}).items()}
+        if FINGER in self.blocks or source_element in self.blocks or source_element == FINGER:
+            raise CosimError(f"element names must differ: {FINGER!r}, {source_element!r}, blocks")
+        self.elements = {FINGER: (list(fmu.inputs), list(fmu.outputs)),
+                         source_element: ([], list(source.names))}
+        self.elements.update({k: (b.input_names, b.output_names) for k, b in self.blocks.items()})
+        self.names = {k: list(v[1]) for k, v in self.elements.items()}
+        self._links = _endpoints(self.elements, rig_connections() if connections is None else connections)
+        fmu.set_io(fmu.inputs, fmu.outputs)
+        source.reset()
+        fmu.initialize(parameters)
+        self.u = {k: np.zeros(len(v[0])) for k, v in self.elements.items()}
+        for b in self.blocks.values():
+            b.reset()
+        self.y = {FINGER: fmu.get_outputs().copy(), source_element: source.block(0.0, self.dt, 1)[0]}
+        for _ in range(len(self.elements)):      # initialisation: settle the feedthrough chains
+            for k, b in self.blocks.items():
+                self.y[k] = b.outputs(self.u[k])
+            self._transfer()
+        self.k = 0
+
+    def _transfer(self):
+        for se, so, ee, ti in self._links:
+            self.u[ee][ti] = self.y[se][so]
+
+    def values(self) -> dict:
+        """{element: its outputs now} (copies)."""
+        return {k: np.array(v, dtype=float) for k, v in self.y.items()}
+
+    def advance(self, n: int) -> tuple[np.ndarray, dict]:
+        """Run n steps: (t (n,) at the steps' ends, {element: (n, outputs)} there)."""
+        dt, fmu, y, u = self.dt, self.fmu, self.y, self.u
+        held = self.source.block((self.k + 1) * dt, dt, n)   # the source at t_k+1 .. t_k+n
+        rec = {k: np.empty((n, len(v))) for k, v in self.names.items()}
+        with master_kernel.single_blas_thread():
+            for i in range(n):
+                fmu.set_inputs(u[FINGER])
+                fmu.do_step((self.k + i) * dt, dt)
+                for k, b in self.blocks.items():
+                    b.step(u[k], dt)
+                    y[k] = b.outputs(u[k])
+                y[FINGER] = fmu.get_outputs().copy()
+                y[self.src] = held[i]
+                self._transfer()
+                for k in rec:
+                    rec[k][i] = y[k]
+        self.k += n
+        return dt * (self.k - n + 1 + np.arange(n)), rec
+
+
 def simulate_jacobi(fmu: FingerFmu, source: HandleSource, duration_s: float, dt: float,
                     parameters: Mapping[str, float] | None = None, blocks: Mapping | None = None,
                     connections=None, source_element: str = "drive") -> JacobiResult:
@@ -103,47 +165,11 @@ def simulate_jacobi(fmu: FingerFmu, source: HandleSource, duration_s: float, dt:
     ``dt``, exchanging ``connections`` ((start element, output, end element, input), as
     ``fmu_src.ssp.rig_connections``, the default) once per step (module docstring). Inputs no
     connection feeds stay 0. ``parameters`` go to the FMU (e.g. ``{"grip_force_N_static": 30}``)."""
-    from fmu_src.ssp import rig_connections
     n = int(round(duration_s / dt))
     if n < 1:
         raise ValueError("duration shorter than one step")
-    blk = {name: ZohBlock(sys) for name, sys in (blocks or {}).items()}
-    if FINGER in blk or source_element in blk or source_element == FINGER:
-        raise CosimError(f"element names must differ: {FINGER!r}, {source_element!r}, blocks")
-    elements = {FINGER: (list(fmu.inputs), list(fmu.outputs)),
-                source_element: ([], list(source.names))}
-    elements.update({k: (b.input_names, b.output_names) for k, b in blk.items()})
-    links = _endpoints(elements, rig_connections() if connections is None else connections)
-    fmu.set_io(fmu.inputs, fmu.outputs)
-    source.reset()
-    fmu.initialize(parameters)
-    held = source.block(0.0, dt, n + 1)
-    u = {k: np.zeros(len(v[0])) for k, v in elements.items()}
-    for b in blk.values():
-        b.reset()
-    y = {FINGER: fmu.get_outputs().copy(), source_element: held[0].copy()}
-
-    def transfer():
-        for se, so, ee, ti in links:
-            u[ee][ti] = y[se][so]
-
-    for _ in range(len(elements)):            # initialisation: settle the feedthrough chains
-        for k, b in blk.items():
-            y[k] = b.outputs(u[k])
-        transfer()
-    rec = {k: np.empty((n + 1, len(v[1]))) for k, v in elements.items()}
-    for k in rec:
-        rec[k][0] = y[k]
-    with master_kernel.single_blas_thread():
-        for i in range(n):
-            fmu.set_inputs(u[FINGER])
-            fmu.do_step(i * dt, dt)
-            for k, b in blk.items():
-                b.step(u[k], dt)
-                y[k] = b.outputs(u[k])
-            y[FINGER] = fmu.get_outputs().copy()
-            y[source_element] = held[i + 1]
-            transfer()
-            for k in rec:
-                rec[k][i + 1] = y[k]
-    return JacobiResult(dt * np.arange(n + 1), {k: list(v[1]) for k, v in elements.items()}, rec)
+    run = JacobiRun(fmu, source, dt, parameters, blocks, connections, source_element)
+    first = run.values()
+    t, rec = run.advance(n)
+    return JacobiResult(np.concatenate([[0.0], t]), run.names,
+                        {k: np.vstack([first[k][None, :], rec[k]]) for k in rec})

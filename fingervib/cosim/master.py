@@ -305,11 +305,12 @@ def simulate(fmu: FingerFmu, source: HandleSource, duration_s: float, dt: float 
                        palm_out, list(run.palm.output_names) if run.palm else [])
 
 
-def _simulate_jacobi(fmu, source, n, dt, parameters, palm, palm_to_fmu) -> CosimResult:
-    """``simulate(coupling="jacobi")``: the same wiring as the default coupling (source signals
-    to the FMU inputs of the same name; palm outputs by ``palm_to_fmu`` and equal names; palm
-    inputs from FMU outputs or the source) through ``jacobi.simulate_jacobi``."""
-    from fingervib.cosim.jacobi import FINGER, simulate_jacobi
+def jacobi_wiring(fmu, source, palm, palm_to_fmu):
+    """(blocks, connections) of ``coupling="jacobi"`` for ``jacobi.JacobiRun``: the same wiring
+    as the default coupling (source signals to the FMU inputs of the same name; palm outputs
+    by ``palm_to_fmu`` and equal names; palm inputs from FMU outputs or the source, element
+    ``"source"``)."""
+    from fingervib.cosim.jacobi import FINGER
     src_names = list(source.names)
     handle_acc = _names("handle_acc")
     if not set(handle_acc) <= set(src_names):
@@ -333,7 +334,15 @@ def _simulate_jacobi(fmu, source, n, dt, parameters, palm, palm_to_fmu) -> Cosim
             else:
                 raise CosimError(f"palm/arm input {n_!r} is neither an FMU output nor a handle signal "
                                  f"({src_names})")
+    return blocks, conns
+
+
+def _simulate_jacobi(fmu, source, n, dt, parameters, palm, palm_to_fmu) -> CosimResult:
+    """``simulate(coupling="jacobi")`` through ``jacobi.simulate_jacobi`` (:func:`jacobi_wiring`)."""
+    from fingervib.cosim.jacobi import FINGER, simulate_jacobi
+    blocks, conns = jacobi_wiring(fmu, source, palm, palm_to_fmu)
     r = simulate_jacobi(fmu, source, n * dt, dt, parameters, blocks, conns, source_element="source")
-    ref = source.sample(r.t)[:, [src_names.index(a) for a in handle_acc]]
+    src_names = list(source.names)
+    ref = source.sample(r.t)[:, [src_names.index(a) for a in _names("handle_acc")]]
     return CosimResult(r.t, r.names[FINGER], r.values[FINGER], ref,
                        r.values.get("palm"), r.names.get("palm", []))

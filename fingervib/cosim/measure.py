@@ -11,7 +11,7 @@ import numpy as np
 
 from fe_core.geometry import SEGMENTS
 from fingervib.cosim.fmu import AXES, DEFAULT_DT, FingerFmu
-from fingervib.cosim.master import _Run, simulate
+from fingervib.cosim.master import COUPLINGS, _Run, jacobi_wiring, simulate
 from fingervib.cosim.sources import ChirpHandle, SineHandle
 from lumped.signals import whole_period_phasors, whole_period_window
 
@@ -39,9 +39,11 @@ class FmuSteppedSineResult:
 def stepped_sine(fmu: FingerFmu, freqs_hz: Sequence[float], direction: str = "x", amplitude: float = 1.0,
                  parameters: Mapping[str, float] | None = None, dt: float = DEFAULT_DT, palm=None,
                  palm_to_fmu=None, min_periods: int = 4, min_window_s: float = 0.02,
-                 rtol: float = 1e-5, max_settle_s: float = 5.0) -> FmuSteppedSineResult:
+                 rtol: float = 1e-5, max_settle_s: float = 5.0,
+                 coupling: str = "extrapolated") -> FmuSteppedSineResult:
     """Stepped-sine co-simulation: per frequency one run (FMU reset), handle acceleration
-    ``amplitude cos(2 pi f t)`` along ``direction``.
+    ``amplitude cos(2 pi f t)`` along ``direction``; ``coupling`` of the palm as in
+    :func:`~fingervib.cosim.master.simulate` (``"jacobi"``: libcosim's exchange).
 
     The lock-in window covers exactly P whole periods in N steps (the step is shortened to
     P/(f N) <= dt, so no leakage); windows follow each other until two consecutive estimates of
@@ -50,6 +52,8 @@ def stepped_sine(fmu: FingerFmu, freqs_hz: Sequence[float], direction: str = "x"
     """
     if direction not in AXES:
         raise ValueError(f"direction must be one of {AXES}")
+    if coupling not in COUPLINGS:
+        raise ValueError(f"coupling must be one of {COUPLINGS}, not {coupling!r}")
     freqs = np.asarray(freqs_hz, dtype=float)
     if np.any(freqs <= 0) or np.any(freqs >= 0.5 / dt):
         raise ValueError(f"frequencies must lie in (0, {0.5 / dt:g}) Hz (Nyquist of the step)")
@@ -60,10 +64,17 @@ def stepped_sine(fmu: FingerFmu, freqs_hz: Sequence[float], direction: str = "x"
     conv = np.zeros(freqs.size, bool)
     for i, f in enumerate(freqs):
         _, N, dt_f = whole_period_window(f, dt, min_periods, min_window_s)
-        run = _Run(fmu, SineHandle(f, phasor), parameters, palm, palm_to_fmu, dt_f)
+        src = SineHandle(f, phasor)
+        if coupling == "jacobi":
+            from fingervib.cosim.jacobi import FINGER, JacobiRun
+            jr = JacobiRun(fmu, src, dt_f, parameters, *jacobi_wiring(fmu, src, palm, palm_to_fmu),
+                           source_element="source")
+            advance = lambda N, jr=jr: (lambda t, rec: (t, rec[FINGER], None))(*jr.advance(N))  # noqa: E731
+        else:
+            advance = _Run(fmu, src, parameters, palm, palm_to_fmu, dt_f).advance
         prev, t_run = None, 0.0
         while True:
-            t, ys, _ = run.advance(N)
+            t, ys, _ = advance(N)
             est = whole_period_phasors(t, ys, f) / amplitude
             t_run += N * dt_f
             if prev is not None and np.max(np.abs(est - prev)) <= rtol * max(np.max(np.abs(est)), 1e-300):

@@ -9,8 +9,16 @@ from libcosimpy.CosimLogging import CosimLogLevel, log_output_level
 from libcosimpy.CosimObserver import CosimObserver
 
 
+def libcosim_step(dt: float) -> float:
+    """The step libcosim takes for ``dt``: its clock counts whole nanoseconds, so a step that is
+    not a whole number of them (a whole-period window's 49937.6 ns) is rounded, and the
+    simulated time drifts from ``k dt`` (4 ns per 10 000 steps there: 0.4 % of a 150 Hz phasor)."""
+    return int(round(dt * 1e9)) * 1e-9
+
+
 def run_libcosim(ssp_path, dt, n, elements=("finger",)):
-    """{element: (outputs after each of n steps (n, p), their names)}, libcosim on its own."""
+    """{element: (outputs after each of n steps (n, p), their names)}, libcosim on its own at
+    the step :func:`libcosim_step` (``dt`` rounded to whole nanoseconds)."""
     log_output_level(CosimLogLevel.WARNING)
     ex = CosimExecution.from_ssp_file(str(ssp_path), step_size=int(round(dt * 1e9)))  # ns
     obs = CosimObserver.create_last_value()
@@ -36,6 +44,6 @@ def rig_lockin(ssp_path, freq_hz, dt, n_settle, n_win):
     from lumped.signals import whole_period_phasors
     n = n_settle + n_win
     runs = run_libcosim(ssp_path, dt, n, ("finger", "shaker"))
-    t = dt * np.arange(1, n + 1)[n_settle:]
+    t = libcosim_step(dt) * np.arange(1, n + 1)[n_settle:]
     return tuple(dict(zip(names, whole_period_phasors(t, y[n_settle:], freq_hz)))
                  for y, names in (runs["finger"], runs["shaker"]))

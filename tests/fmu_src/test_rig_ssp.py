@@ -434,3 +434,30 @@ def test_pythonfmu_finger_in_libcosim_and_ecospy_equals_fingervib_cosim(built, t
     assert scaled(ys, ref) <= 1e-6
     ye = run_ecospy(pkg, DT, n, names)
     assert scaled(ye, ref) <= 1e-6
+
+
+def test_stepped_sine_with_jacobi_coupling_is_what_libcosim_measures_on_the_ssp(built):
+    """fingervib.cosim.stepped_sine(coupling="jacobi") (the measurement behind the co-simulation
+    check, palm loop closed) and the same lock-in on FingerOnHandle.ssp run by libcosim for as
+    many steps give the same phasors: within 1e-6 of the largest. At 125 Hz the whole-period
+    window's step is 50 us exactly: libcosim's clock counts whole nanoseconds
+    (libcosim_run.libcosim_step), and a rounded step would drift the phase (0.3 % at 150 Hz)."""
+    from fingervib.cosim import FingerFmu, stepped_sine
+    from lumped.signals import whole_period_phasors, whole_period_window
+    f = 125.0
+    with FingerFmu(built["finger"]) as fm:
+        res = stepped_sine(fm, [f], "x", parameters={"grip_force_N_static": GRIP}, dt=DT,
+                           palm=palm_arm_block(), coupling="jacobi", rtol=1e-6, max_settle_s=0.5)
+    _, n_win, dt = whole_period_window(f, DT, 4, 0.02)
+    assert dt * 1e9 == round(dt * 1e9)
+    n_settle = int(round(res.settle_s[0] / dt))
+    src = statespace_fmu.build_sine_source_fmu(built["out"] / "src_sine", f, [1.0, 0.0, 0.0], dt)
+    pkg = ssp.write_handle_ssp(built["out"] / "ssp_sine", built["finger"], built["palm"], src, GRIP, dt)
+    ys, names = run_libcosim(pkg, dt, n_settle + n_win)["finger"]
+    t = dt * np.arange(1, n_settle + n_win + 1)[n_settle:]
+    H = whole_period_phasors(t, ys[n_settle:], f)
+    ref = np.array([res.output(nm)[0] for nm in names])
+    seg = [i for i, nm in enumerate(names) if nm.endswith("_x") and "acc" in nm]
+    err = np.max(np.abs(H - ref)[seg]) / np.max(np.abs(ref[seg]))
+    print(f"stepped_sine(jacobi) vs libcosim on the SSP: {err:.3g} of the largest segment phasor")
+    assert err <= 1e-6
