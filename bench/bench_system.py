@@ -37,7 +37,7 @@ from fingervib.stages import fmu as st_fmu  # noqa: E402
 from fingervib.stages import rom as st_rom  # noqa: E402
 from fingervib.cache import default_cache_dir  # noqa: E402
 from fingervib.config import load_config  # noqa: E402
-from fmu_src.native_fmu import c_compiler  # noqa: E402
+from fmu_src.platforms import c_compiler  # noqa: E402
 from fmu_src.romdata import load_rom_stack  # noqa: E402
 
 REPEATS = 5

@@ -46,7 +46,7 @@ def mode() -> str:
 
 
 def _compile(lib: Path) -> None:
-    from fmu_src.native_fmu import c_compiler
+    from fmu_src.platforms import c_compiler
     cc = c_compiler()
     if cc is None:
         raise KernelError("no C compiler (gcc or cc) found")

@@ -89,7 +89,7 @@ def build_native_fmu(rom: str | Path | None = None, out: str | Path = ".", fmi_v
                      platforms=None) -> Path:
     """Build ``FingerFE_native.fmu`` (plain C, gcc; with ``fmi_version=3``
     ``FingerFE_native_fmi3.fmu``, FMI 3.0) into ``out`` and return its path; ``platforms``:
-    the cross targets to add (``native_fmu.select_targets``; None: those whose compiler is found)."""
+    the cross targets to add (``platforms.select_targets``; None: those whose compiler is found)."""
     import zipfile
 
     from .native_fmu import NativeBuildError, build_native_fmu as _build
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=Non
     parser.add_argument("--fmi3", action="store_true",
                         help="also build FingerFE_native_fmi3.fmu: the native FMU as FMI 3.0 "
                              "co-simulation (same C core; needs gcc)")
-    from .native_fmu import platform_names
+    from .platforms import platform_names
     parser.add_argument("--platforms", type=_platform_list, default=None, metavar="LIST",
                         help=f"comma-separated platforms of the native FMUs' binaries, of "
                              f"{','.join(platform_names())} (this platform's is always built; "
@@ -261,7 +261,7 @@ def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=Non
             native = build_native_fmu(rom, args.out, platforms=args.platforms)
         else:
             build_fmu(rom, args.out)
-            from .native_fmu import c_compiler
+            from .platforms import c_compiler
             if c_compiler() is not None:
                 native = build_native_fmu(rom, args.out, platforms=args.platforms)
             else:
@@ -289,7 +289,7 @@ def main(argv: list[str] | None = None, prog: str | None = None, compute_rom=Non
 def _platform_list(text: str) -> list[str]:
     """``--platforms``: comma-separated known platform names (an unknown one: a usage error
     before anything is built)."""
-    from .native_fmu import platform_names
+    from .platforms import platform_names
     names = [p.strip() for p in text.split(",") if p.strip()]
     unknown = [n for n in names if n not in platform_names()]
     if not names or unknown:

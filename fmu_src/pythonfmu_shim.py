@@ -22,8 +22,8 @@ import zipfile
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from .native_fmu import (ZIP_EXEC_MODE, ZIP_FILE_MODE, c_compiler, fmi_headers_dir,
-                         platform_folder, zip_put)
+from .native_fmu import ZIP_EXEC_MODE, ZIP_FILE_MODE, fmi_headers_dir, zip_put
+from .platforms import c_compiler, platform_folder
 from .variables import Var
 
 HERE = Path(__file__).resolve().parent

@@ -10,7 +10,7 @@ same for every model (the matrices are data: ``resources/statespace.bin``), so i
 once per platform and process.
 
 Binaries: this platform's and, where MinGW-w64 is on PATH, win64's, compiled from the same
-``statespace.c`` (``native_fmu.select_targets``; a missing cross compiler is one line on stderr).
+``statespace.c`` (``platforms.select_targets``; a missing cross compiler is one line on stderr).
 
 ModelStructure: an output depends on exactly the inputs of its non-zero ``D`` row (a constant
 factor: ``dependenciesKind="constant"``); in initialization mode the outputs are ``C x0 + D u``,
@@ -30,9 +30,9 @@ from xml.etree.ElementTree import SubElement, tostring
 
 import numpy as np
 
-from .native_fmu import (ZIP_EXEC_MODE, NativeBuildError, compile_c, fmi2_cosimulation,
-                         fmi2_model_description_root, fmi2_sources, fmi_headers_dir, log_categories,
-                         select_targets, zip_put)
+from .native_fmu import (ZIP_EXEC_MODE, fmi2_cosimulation, fmi2_model_description_root,
+                         fmi2_sources, fmi_headers_dir, log_categories, zip_put)
+from .platforms import NativeBuildError, compile_c, select_targets
 from .variables import UNBOUNDED, _BASE_UNITS, _QUANTITY
 
 #: units of the rig's electrical signals (the finger's variables use mechanical ones only)
@@ -128,7 +128,7 @@ def build_statespace_fmu(out, identifier: str, A, B, C, D, inputs: list[Signal],
                          description: str, x0=None, cc: str | None = None, platforms=None) -> Path:
     """Write ``out/<identifier>.fmu`` for the state-space model and return its path: this
     platform's binary (compiler ``cc``, default ``c_compiler``) and those of ``platforms``
-    (``native_fmu.select_targets``: None adds every cross target whose compiler is found)."""
+    (``platforms.select_targets``: None adds every cross target whose compiler is found)."""
     data, guid = statespace_data(A, B, C, D, x0)
     md = model_description(identifier, identifier, guid, description, inputs, outputs, D)
     targets = select_targets(platforms)
@@ -140,7 +140,7 @@ def build_statespace_fmu(out, identifier: str, A, B, C, D, inputs: list[Signal],
     fmu = out / f"{identifier}.fmu"
     libs = [(f"binaries/{target.name}/{identifier}{target.suffix}",
              _library(target, cc if i == 0 else tcc)) for i, (target, tcc) in enumerate(targets)
-            if target.fmi2]  # FMI 2.0 only: no aarch64 folder (native_fmu.TARGETS)
+            if target.fmi2]  # FMI 2.0 only: no aarch64 folder (platforms.TARGETS)
     part = fmu.with_name(fmu.name + ".part")
     with zipfile.ZipFile(part, "w", zipfile.ZIP_DEFLATED) as z:
         zip_put(z, "modelDescription.xml", md)

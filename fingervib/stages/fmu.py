@@ -86,7 +86,7 @@ def native_fmu_in_out(stack: Path, out: Path, python_fmu: Path, grips) -> dict:
     ``stack``) and check it against the pythonfmu FMU at every grip level and midway between
     the first two. Returns the summary entry; without a C compiler the entry says so and
     nothing is built (the pythonfmu FMU is the one the run needs)."""
-    from fmu_src.native_fmu import c_compiler
+    from fmu_src.platforms import c_compiler
 
     fmu, stamp = Path(out) / "FingerFE_native.fmu", Path(out) / "FingerFE_native.fmu.check.json"
     if fmu.exists() and stamp.exists():

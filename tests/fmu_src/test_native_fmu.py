@@ -12,7 +12,7 @@ import scipy.linalg
 
 from fmu_src import build as build_fmu
 from fingervib.cosim import CosimError, FingerFmu
-from fmu_src import native_fmu, romdata
+from fmu_src import native_fmu, platforms, romdata
 from fmu_src.stepper import GripStepper
 from tests.fmu_src.synthetic_rom import write_modal_integrated_stack
 
@@ -191,7 +191,7 @@ def test_huge_step_is_discarded_and_the_instance_stays_usable(modal_fmu):
 
 
 def test_no_compiler_is_a_clear_build_error(modal_stack_path, tmp_path, monkeypatch):
-    monkeypatch.setattr(native_fmu.shutil, "which", lambda name: None)
+    monkeypatch.setattr(platforms.shutil, "which", lambda name: None)
     with pytest.raises(build_fmu.BuildError, match="no C compiler"):
         build_fmu.build_fmu(modal_stack_path, tmp_path, native=True)
     assert not list(tmp_path.glob("*.fmu"))

@@ -1,4 +1,4 @@
-"""The native FMUs' win64 binaries (``fmu_src.native_fmu.TARGETS``): cross-compiled with MinGW-w64
+"""The native FMUs' win64 binaries (``fmu_src.platforms.TARGETS``): cross-compiled with MinGW-w64
 from the same sources, they export the FMI functions and only need system DLLs, and, where Wine
 runs, a C host cross-compiled for win64 steps the FMU's DLL to within 1e-12 of scale of the
 linux64 library stepped by the same host compiled for linux.
@@ -16,11 +16,11 @@ import numpy as np
 import pytest
 
 from fmu_src import build as build_fmu
-from fmu_src import native_fmu, romdata, statespace_fmu
+from fmu_src import native_fmu, platforms, romdata, statespace_fmu
 from fmu_src.stepper import GripStepper
 from tests.fmu_src.synthetic_rom import write_modal_integrated_stack
 
-MINGW = native_fmu.TARGETS["win64"].compilers[0]
+MINGW = platforms.TARGETS["win64"].compilers[0]
 pytestmark = [
     pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is not installed"),
     pytest.mark.skipif(shutil.which(MINGW) is None,
@@ -122,9 +122,9 @@ def test_multi_platform_fmus_validate_clean(fmus):
 
 
 def test_a_missing_cross_compiler_leaves_win64_out_with_one_line(stack_path, tmp_path, monkeypatch, capsys):
-    monkeypatch.setitem(native_fmu.TARGETS, "win64",
-                        native_fmu.Target("win64", "x86_64-windows", ".dll", ("no-such-mingw-gcc",), "install it"))
-    monkeypatch.setattr(native_fmu, "_SAID", set())
+    monkeypatch.setitem(platforms.TARGETS, "win64",
+                        platforms.Target("win64", "x86_64-windows", ".dll", ("no-such-mingw-gcc",), "install it"))
+    monkeypatch.setattr(platforms, "_SAID", set())
     fmu = build_fmu.build_native_fmu(stack_path, tmp_path, platforms=["linux64", "win64"])
     build_fmu.build_native_fmu(stack_path, tmp_path / "again")  # default: cross targets if found
     err = [line for line in capsys.readouterr().err.splitlines() if line.strip()]

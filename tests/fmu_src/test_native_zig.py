@@ -1,4 +1,4 @@
-"""The native FMUs' darwin and linux aarch64 binaries (``fmu_src.native_fmu.TARGETS``: zig's clang
+"""The native FMUs' darwin and linux aarch64 binaries (``fmu_src.platforms.TARGETS``: zig's clang
 from the ``ziglang`` package, asked for by name): the right file format and architecture, the
 FMI functions exported, fmpy validate clean; where Debian's qemu-user and the aarch64 C library
 (libc6-arm64-cross) are installed, a C host compiled for aarch64 steps the aarch64-linux library
@@ -17,7 +17,7 @@ import zipfile
 import numpy as np
 import pytest
 
-from fmu_src import native_fmu, romdata, statespace_fmu
+from fmu_src import native_fmu, platforms, romdata, statespace_fmu
 from tests.fmu_src.synthetic_rom import write_modal_integrated_stack
 from tests.fmu_src.test_native_win64 import PORTABLE_HOST3, fmi2_cosimulation_functions, parse, so_exports
 
@@ -156,7 +156,7 @@ def test_aarch64_linux_library_under_qemu_steps_like_the_x86_64_one(fmus, tmp_pa
     inc = str(native_fmu.fmi3_headers_dir())
     subprocess.run(["gcc", "-O1", "-I", inc, str(src), "-o", str(tmp_path / "host3"), "-ldl"],
                    check=True, capture_output=True)
-    subprocess.run([*native_fmu.zig_cc(), "-target", "aarch64-linux-gnu", "-O1", "-I", inc, str(src),
+    subprocess.run([*platforms.zig_cc(), "-target", "aarch64-linux-gnu", "-O1", "-I", inc, str(src),
                     "-o", str(tmp_path / "host3_a64"), "-ldl"], check=True, capture_output=True)
     d = tmp_path / "fmu"
     with zipfile.ZipFile(fmus[1]) as z:
