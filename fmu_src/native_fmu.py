@@ -23,7 +23,7 @@ What this module does (``build_native_fmu``):
    it and zips the FMU with regular-file modes. The C source, the header ``native/fv_common.h``
    it shares with ``native/statespace.c`` and the FMI headers go into ``sources/`` as well, so
    the FMU can be compiled for another platform.
-5. cross-compiles the same source for the other platforms of ``TARGETS`` whose compiler is on
+5. cross-compiles the same source for the other platforms of ``platforms.TARGETS`` whose compiler is on
    PATH (``platforms``): win64 with Debian's MinGW-w64 GCC (``x86_64-w64-mingw32-gcc``,
    ``apt-get install gcc-mingw-w64-x86-64``) into ``binaries/win64/`` (FMI 3:
    ``binaries/x86_64-windows/``). The C code needs no BLAS or LAPACK (its products and matrix
@@ -32,8 +32,8 @@ What this module does (``build_native_fmu``):
    it imports only KERNEL32.dll and msvcrt.dll, present on every Windows. Why MinGW and not zig
    (``ziglang`` on PyPI): it is GCC 12.2 like the linux64 build, so both binaries run the same
    optimiser on the same source and give the same floating-point results (tests compare them
-   under Wine), and it is a ~25 s apt install (56 MB, gcc-mingw-w64-x86-64-win32); zig's clang is the way to darwin and linux aarch64,
-   not done yet. A missing cross compiler never fails the build: that platform is left out with
+   under Wine), and it is a ~25 s apt install (56 MB, gcc-mingw-w64-x86-64-win32); darwin and linux aarch64 come
+   from zig's clang instead (``platforms.TARGETS``), asked for by name. A missing cross compiler never fails the build: that platform is left out with
    a one-line message naming the compiler.
 
 FMI 3.0 (``fmi_version=3``): ``native/fingerfe_native3.c`` includes ``fingerfe_native.c`` (its
@@ -57,14 +57,10 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
-import shutil
 import struct
-import subprocess
-import sys
 import tempfile
 import uuid
 import zipfile
-from dataclasses import dataclass
 from pathlib import Path
 from xml.etree.ElementTree import Element, SubElement, tostring
 
@@ -73,6 +69,8 @@ import scipy.linalg
 import scipy.sparse
 import scipy.sparse.csgraph
 
+from .platforms import (NativeBuildError, Target, _say_once, compile_c, host_target,
+                        platform_folder, select_targets, target_compiler)
 from .romdata import RomStack
 from .variables import fmu_variables, model_structure, real_attributes, unit_definitions
 
@@ -86,7 +84,6 @@ DATA_FILE = "fingerfe_native.bin"
 DATA_MAGIC = b"FVNATIV1"
 MAX_BLOCK = 64          # must match MAX_BLOCK in the C source
 MAX_MODAL_COND = 1e8    # eigenvector condition number accepted for a modal transform
-CFLAGS = ("-O3", "-std=c99", "-fPIC", "-shared", "-Wall", "-Wextra", "-Wno-unused-parameter")
 
 #: The standard FMI 2.0 headers, unmodified (the Modelica Association's 2.0.1 release, as shipped
 #: by fmu-manipulation-toolbox), next to the C source. fmpy's copies (fmpy/c-code) are not used:
@@ -102,10 +99,6 @@ FMU3_NAME = "FingerFE_native_fmi3.fmu"
 # them unzip creates 0600 files, and an FMU unpacked by one user cannot be read by another.
 ZIP_FILE_MODE = 0o100644
 ZIP_EXEC_MODE = 0o100755
-
-
-class NativeBuildError(RuntimeError):
-    """The native FMU cannot be built (no compiler, a level not block-diagonalisable, ...)."""
 
 
 # ----------------------------------------------------------------------------------------------
@@ -348,113 +341,6 @@ def fmi3_headers_dir() -> Path:
     return d
 
 
-def platform_folder(fmi_version: int = 2) -> str:
-    """``binaries/`` folder of this platform: FMI 2 names (linux64), FMI 3 tuples (x86_64-linux)."""
-    from fmpy import platform, platform_tuple
-    return platform_tuple if fmi_version == 3 else platform
-
-
-def c_compiler() -> str | None:
-    """Path of the C compiler the native builds use (gcc, else cc), or None."""
-    return shutil.which("gcc") or shutil.which("cc")
-
-
-@dataclass(frozen=True)
-class Target:
-    """A platform the native FMUs can carry a binary for."""
-    name: str                     # FMI 2 platform folder (binaries/<name>/)
-    fmi3: str                     # FMI 3 platform tuple (binaries/<fmi3>/)
-    suffix: str                   # shared-library file suffix
-    compilers: tuple[str, ...]    # the compiler, first found on PATH
-    install: str                  # how to get it (the message when it is missing)
-    flags: tuple[str, ...] = ()   # added to CFLAGS
-
-
-#: Cross targets (the host's own binary is always built, with ``c_compiler``). win64: MinGW-w64
-#: GCC (module docstring); -static-libgcc so that the DLL needs no libgcc_s_seh-1.dll, -s
-#: (stripped) because MinGW leaves its static runtime's symbols in (240 KB instead of 60 KB).
-TARGETS = {
-    "win64": Target("win64", "x86_64-windows", ".dll", ("x86_64-w64-mingw32-gcc",),
-                    "apt-get install gcc-mingw-w64-x86-64", ("-static-libgcc", "-s")),
-}
-
-
-def host_target() -> Target:
-    """This platform as a :class:`Target` (compiler: ``c_compiler``)."""
-    plat = platform_folder()
-    ext = {"linux": ".so", "darwin": ".dylib", "win": ".dll"}
-    suffix = next((e for k, e in ext.items() if plat.startswith(k)), ".so")
-    return Target(plat, platform_folder(3), suffix, ("gcc", "cc"), "install gcc")
-
-
-def target_compiler(target: Target) -> str | None:
-    """Path of ``target``'s C compiler, or None."""
-    if target.name == platform_folder():
-        return c_compiler()
-    return next((p for p in map(shutil.which, target.compilers) if p), None)
-
-
-def platform_names() -> list[str]:
-    """Every platform name ``platforms`` accepts: this one and the cross targets."""
-    return [platform_folder()] + [n for n in TARGETS if n != platform_folder()]
-
-
-_SAID: set[str] = set()
-
-
-def _say_once(msg: str) -> None:
-    """``msg`` on stderr unless this process said it already (a run builds several FMUs)."""
-    if msg not in _SAID:
-        _SAID.add(msg)
-        print(msg, file=sys.stderr)
-
-
-def select_targets(platforms=None, say=None) -> list[tuple[Target, str]]:
-    """(target, compiler) of each platform to build: this platform's first (always: a missing
-    host compiler is the caller's NativeBuildError), then the requested cross targets
-    (``platforms``: names or a comma-separated string; None: every cross target whose compiler
-    is found). A cross target whose compiler is missing is left out with one line through
-    ``say`` (default: stderr, once per process and platform) naming the compiler; an unknown
-    name is a NativeBuildError."""
-    say = say or _say_once
-    host = host_target()
-    if isinstance(platforms, str):
-        platforms = [p for p in platforms.split(",") if p.strip()]
-    names = [p.strip() for p in platforms] if platforms is not None else list(TARGETS)
-    unknown = [n for n in names if n != host.name and n not in TARGETS]
-    if unknown:
-        raise NativeBuildError(f"unknown platform(s) {', '.join(unknown)}: choose from "
-                               f"{', '.join(platform_names())}")
-    chosen = [(host, target_compiler(host))]
-    for n in dict.fromkeys(names):
-        if n == host.name:
-            continue
-        cc = target_compiler(TARGETS[n])
-        if cc is None:
-            say(f"native FMU: no {n} binary: cross compiler {TARGETS[n].compilers[0]} not found "
-                f"on PATH ({TARGETS[n].install}); built without it")
-        else:
-            chosen.append((TARGETS[n], cc))
-    return chosen
-
-
-def compile_c(src: Path, lib: Path, cc: str, includes, extra=(), target: Target | None = None) -> Path:
-    """``cc CFLAGS [target flags] [extra] -I... src -o lib -lm``; a failure or any warning is a
-    NativeBuildError (warnings are bugs in these sources, on every platform)."""
-    flags = target.flags if target else ()
-    cmd = [cc, *CFLAGS, *flags, *extra]
-    for d in includes:
-        cmd += ["-I", str(d)]
-    cmd += [str(src), "-o", str(lib), "-lm"]
-    r = subprocess.run(cmd, capture_output=True, text=True)
-    where = f" for {target.name}" if target else ""
-    if r.returncode != 0:
-        raise NativeBuildError(f"compiling {src.name}{where} failed:\n{' '.join(cmd)}\n{r.stderr}")
-    if r.stderr.strip():
-        raise NativeBuildError(f"compiler warnings in {src.name}{where}:\n{r.stderr}")
-    return lib
-
-
 def compile_library(out_dir: Path, cc: str | None = None, fmi_version: int = 2,
                     target: Target | None = None) -> Path:
     """Compile the C source (FMI 2, or the FMI 3 wrapper) for ``target`` (default: this
@@ -470,9 +356,10 @@ def compile_library(out_dir: Path, cc: str | None = None, fmi_version: int = 2,
     lib = out_dir / f"{MODEL_IDENTIFIER}{target.suffix}"
     if fmi_version == 3:
         # hidden by default: only the fmi3* functions (FMI3_Export) leave the library, not the
-        # wrapped fmi2 ones (on Windows only the dllexport ones are exported anyway)
+        # wrapped fmi2 ones (on Windows only the dllexport ones are exported anyway); one
+        # architecture per FMI 3 folder (darwin64's first triple: x86_64-darwin)
         return compile_c(C_SOURCE3, lib, cc, [fmi_headers_dir(), fmi3_headers_dir()],
-                         ["-fvisibility=hidden"], target)
+                         ["-fvisibility=hidden"], target, list(target.zig[:1]))
     return compile_c(C_SOURCE, lib, cc, [fmi_headers_dir()], (), target)
 
 
@@ -524,6 +411,10 @@ def build_native_fmu(stack: RomStack, out: str | Path, cc: str | None = None, fm
     with tempfile.TemporaryDirectory(prefix="fingerfe_native_") as tmp:
         libs = []
         for i, (target, tcc) in enumerate(targets):
+            if fmi_version == 2 and not target.fmi2:
+                _say_once(f"native FMU: no {target.name} binary in the FMI 2 FMU (FMI 2.0 has no "
+                          f"platform folder for it; the FMI 3 FMU carries it: --fmi3)")
+                continue
             d = Path(tmp) / target.name
             d.mkdir()
             lib = compile_library(d, cc if i == 0 and cc else tcc, fmi_version, target)
