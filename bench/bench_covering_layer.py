@@ -147,23 +147,18 @@ def effect(cfg, mesh, preset, grip, cache, factor):
     to it, (c) the bonded layer on the shipped state, (d) the bonded layer on the state of (b)."""
     from fe_core.harmonic import resonance_and_peak, transmissibility
     from fe_core.linearise import linearise
-    from fe_core.preload import PreloadParams, build_preload, continue_preload
+    from fe_core.preload import continue_preload
     from fingervib.stages import preload as st_preload
     from fingervib.stages.mesh import fe_params
-    from fingervib.stages.preload_inputs import PRESSURE_ORDER
+    from fingervib.stages.preload_inputs import preload_setup
     from fingervib.stages.sweep import frequency_grid, reduced_basis_sweep
     materials, palm, joints, contact = fe_params(cfg)
-    params = PreloadParams(moment_ratio=tuple(cfg.grip.moment_ratio_dip_pip_mcp),
-                           friction_coefficient=cfg.contact.friction_coefficient,
-                           backend=cfg.solver.backend,
-                           pressure_order=PRESSURE_ORDER[cfg.grip.soft_tissue_pressure],
-                           contact_nodes=cfg.contact.nodes)
     state0 = st_preload.preload_stage(cfg, mesh, preset, grip, cache)
     t0 = time.perf_counter()
 
     def setup_at(lam):
-        return build_preload(mesh, materials, palm, joints, dataclasses.replace(
-            contact, normal_modulus_factor=3.0 + lam * (factor - 3.0)), params)
+        return preload_setup(cfg, mesh, dataclasses.replace(
+            contact, normal_modulus_factor=3.0 + lam * (factor - 3.0)))
     state_f = continue_preload(setup_at, state0, grip)
     t_cont = time.perf_counter() - t0
     freqs = frequency_grid(cfg)

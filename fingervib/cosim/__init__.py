@@ -30,11 +30,11 @@ point values at the communication points; the transmissibility is referred to th
 from fingervib.errors import CosimError
 from fingervib.cosim.fmu import AXES, DEFAULT_DT, FingerFmu
 from fingervib.cosim.master import COUPLINGS, DEFAULT_PALM_TO_FMU, CosimResult, _Run, simulate
-from fingervib.cosim.jacobi import JacobiResult, SineSignals, simulate_jacobi
+from fingervib.cosim.jacobi import JacobiResult, simulate_jacobi
 from fingervib.cosim.measure import (FmuSteppedSineResult, SweptSineResult, stepped_sine,
                                      swept_sine)
 from fingervib.cosim.sources import (ArrayHandle, CallableHandle, ChirpHandle, HandleSource,
-                                     SineHandle, StateSpaceHandle, ZohBlock)
+                                     SineHandle, SineSignals, StateSpaceHandle, ZohBlock)
 
 __all__ = ["CosimError", "FingerFmu", "DEFAULT_DT", "AXES", "DEFAULT_PALM_TO_FMU", "CosimResult",
            "simulate", "FmuSteppedSineResult", "SweptSineResult", "stepped_sine", "swept_sine",

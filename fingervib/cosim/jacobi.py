@@ -25,7 +25,7 @@ The source holds step averages (``HandleSource.block``): its output at t_k is it
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping, Sequence
+from typing import Mapping
 
 import numpy as np
 
@@ -50,29 +50,6 @@ class JacobiResult:
     def __getitem__(self, key: tuple[str, str]) -> np.ndarray:
         element, name = key
         return self.values[element][:, self.names[element].index(name)]
-
-
-class SineSignals(HandleSource):
-    """Signals Re(P_j e^{iwt}) named ``names`` (e.g. the shaker's ``shaker_voltage_*``), held
-    as exact step averages (as ``SineHandle``, and ``fmu_src.statespace_fmu``'s sine FMUs)."""
-
-    def __init__(self, freq_hz: float, phasors: Sequence[complex], names: Sequence[str]):
-        if not freq_hz > 0:
-            raise ValueError("freq_hz must be > 0")
-        self.freq_hz, self.w = float(freq_hz), 2 * np.pi * float(freq_hz)
-        self.phasors = np.asarray(phasors, dtype=complex).ravel()
-        self.names = tuple(names)
-        if self.phasors.size != len(self.names):
-            raise ValueError("one phasor per name")
-
-    def sample(self, t):
-        t = np.atleast_1d(np.asarray(t, dtype=float))
-        return (np.exp(1j * self.w * t)[:, None] * self.phasors[None, :]).real
-
-    def block(self, t0, dt, n):
-        t = t0 + dt * np.arange(n)
-        avg = (np.exp(1j * self.w * dt) - 1.0) / (1j * self.w * dt)
-        return (np.exp(1j * self.w * t)[:, None] * (avg * self.phasors)[None, :]).real
 
 
 def _endpoints(elements: dict, connections):

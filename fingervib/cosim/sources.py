@@ -38,20 +38,20 @@ class HandleSource:
         raise NotImplementedError
 
 
-class SineHandle(HandleSource):
-    """Steady sine a(t) = Re(A e^{iwt}) per axis with velocity and displacement consistent with it
-    (zero-mean steady state: v = Re(A/(iw) e^{iwt}), d = Re(-A/w^2 e^{iwt})). Step averages are
-    exact: mean of e^{iwt} over [t, t+dt] = e^{iwt} (e^{iw dt} - 1)/(iw dt)."""
+class SineSignals(HandleSource):
+    """Signals Re(P_j e^{iwt}) named ``names`` (e.g. the shaker's ``shaker_voltage_*``), held
+    as exact step averages: mean of e^{iwt} over [t, t+dt] = e^{iwt} (e^{iw dt} - 1)/(iw dt)
+    (as ``fmu_src.statespace_fmu``'s sine FMUs)."""
 
-    names = tuple(_names("handle_acc") + _names("handle_vel") + _names("handle_disp"))
-
-    def __init__(self, freq_hz: float, acc_phasor: Sequence[complex]):
+    def __init__(self, freq_hz: float, phasors: Sequence[complex], names: Sequence[str]):
         if not freq_hz > 0:
             raise ValueError("freq_hz must be > 0")
         self.freq_hz = float(freq_hz)
         self.w = 2 * math.pi * self.freq_hz
-        A = np.asarray(acc_phasor, dtype=complex).reshape(3)
-        self.phasors = np.concatenate([A, A / (1j * self.w), -A / self.w ** 2])
+        self.phasors = np.asarray(phasors, dtype=complex).ravel()
+        self.names = tuple(names)
+        if self.phasors.size != len(self.names):
+            raise ValueError("one phasor per name")
 
     def sample(self, t) -> np.ndarray:
         t = np.atleast_1d(np.asarray(t, dtype=float))
@@ -61,6 +61,22 @@ class SineHandle(HandleSource):
         t = t0 + dt * np.arange(n)
         avg = (np.exp(1j * self.w * dt) - 1.0) / (1j * self.w * dt)
         return (np.exp(1j * self.w * t)[:, None] * (avg * self.phasors)[None, :]).real
+
+
+class SineHandle(SineSignals):
+    """Steady sine a(t) = Re(A e^{iwt}) per axis with velocity and displacement consistent with it
+    (zero-mean steady state: v = Re(A/(iw) e^{iwt}), d = Re(-A/w^2 e^{iwt})); exact step
+    averages (``SineSignals``)."""
+
+    names = tuple(_names("handle_acc") + _names("handle_vel") + _names("handle_disp"))
+
+    def __init__(self, freq_hz: float, acc_phasor: Sequence[complex]):
+        if not freq_hz > 0:
+            raise ValueError("freq_hz must be > 0")
+        w = 2 * math.pi * float(freq_hz)
+        A = np.asarray(acc_phasor, dtype=complex).reshape(3)
+        super().__init__(freq_hz, np.concatenate([A, A / (1j * w), -A / w ** 2]),
+                         type(self).names)
 
 
 class ChirpHandle(HandleSource):

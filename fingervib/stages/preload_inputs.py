@@ -49,11 +49,14 @@ def preload_path(config: Config, mesh, preset: str, grip_N: float, cache: StageC
     return cache.root / "preload" / f"preload_{grip_label(grip_N)}N_{key}.npz"
 
 
-def preload_setup(config: Config, mesh):
+def preload_setup(config: Config, mesh, contact=None):
     """``fe_core.preload.PreloadSetup`` of the config's materials, joints, palm/arm, contact
-    and grip parameters on ``mesh`` (what every preload of this config solves)."""
+    and grip parameters on ``mesh`` (what every preload of this config solves); ``contact``
+    (``fe_core.model.CoveringSpringParams``) replaces the config's covering springs (a
+    measurement's variant, e.g. ``bench/bench_covering_layer.py``)."""
     from fe_core.preload import PreloadParams, build_preload
-    materials, palm, joints, contact = fe_params(config)
+    materials, palm, joints, config_contact = fe_params(config)
+    contact = config_contact if contact is None else contact
     params = PreloadParams(moment_ratio=tuple(config.grip.moment_ratio_dip_pip_mcp),
                            friction_coefficient=config.contact.friction_coefficient,
                            backend=config.solver.backend,
