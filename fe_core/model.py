@@ -81,7 +81,7 @@ class CoveringSpringParams:
     a thin layer's compression modulus; the constrained modulus K + 4μ/3 (2 GPa with D1 = 1e-9)
     would hold only for a laterally confined layer. The covering bonded to the handle lies in
     between: measured under the preloaded contact forces, a uniform factor of ~11
-    (``bench/bench_covering_layer.py``; ``fe_core.linearise`` can use the layer itself). The unpreloaded skin (μ ≈ 3.4 kPa) is
+    (``bench/bench_covering_layer.py``). The unpreloaded skin (μ ≈ 3.4 kPa) is
     ~260× softer in shear than the covering, so the choice hardly changes the finger's response. tangential_ratio None → k_t = μ_c A/t
     (ratio 1/3, the layer's own shear stiffness: sticking contact). thickness_m None → the
     mesh's ``covering_thickness_m``.

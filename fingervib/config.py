@@ -134,12 +134,6 @@ class ContactConfig:
     # "vertices" the P1 vertices only, whose P2 midpoints sink through the covering
     # (fe_core.preload.SkinP2, skin_overclosure_m; default.toml)
     nodes: Literal["vertices", "p2"] = "p2"
-    # the covering in the vibration model: "bonded_layer" the 1.5 mm layer as the nearly
-    # incompressible continuum bonded to the handle that it is (fe_core.covering_layer; every
-    # pair of contact nodes coupled through it), "winkler" one spring per node, E_eff = 3 μ_c
-    # (the preload's contact law). Dynamic only: the preload uses the Winkler law either way
-    # (default.toml; bench/bench_covering_layer.py)
-    covering: Literal["winkler", "bonded_layer"] = "winkler"
 
 
 @dataclass(frozen=True)

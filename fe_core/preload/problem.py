@@ -55,8 +55,8 @@ bonded to the handle and nearly incompressible (K = 2/D1 = 2 GPa) cannot thin lo
 a layer with free lateral faces does; under the contact forces of the coarse 30 N state it
 compresses 0.13 mm at most (9 % of t, inside the linear range), against the Winkler law's
 0.41 mm, i.e. a uniform Winkler modulus ~11 μ_c instead of 3 μ_c. The preload keeps the
-Winkler law: re-solved at 17.7 μ_c the state has the same strain to 0.05 % (same bench);
-the vibration model can take the layer itself (``linearise(covering="bonded_layer")``).
+Winkler law: re-solved at 10.7 μ_c the state has the same strain to 0.03 % and moment scale
+to 0.2 % (same bench), but the vibration model's resonances and peak T move 4–7 %.
 
 Load control: the mean flexion, not the moment
 ----------------------------------------------

@@ -76,12 +76,10 @@ def distance(inputs_a: dict, inputs_b: dict) -> float:
 def interpolate(config: Config, inputs_from: dict, lam: float) -> Config:
     """``config`` with its preload inputs at λ along the straight path from ``inputs_from``
     (λ = 0) to its own (λ = 1)."""
-    from fingervib.stages.preload_inputs import DYNAMIC_ONLY_CONTACT, preload_inputs
+    from fingervib.stages.preload_inputs import preload_inputs
     to = preload_inputs(config)
     mixed = _lerp(inputs_from, to, lam, "preload")
     sections = {s: _build(type(getattr(config, s)), mixed[s], s) for s in SECTIONS}
-    sections["contact"] = dataclasses.replace(sections["contact"], **{    # not preload inputs
-        k: getattr(config.contact, k) for k in DYNAMIC_ONLY_CONTACT})
     grip = dataclasses.replace(config.grip,
                                moment_ratio_dip_pip_mcp=tuple(mixed["moment_ratio"]))
     return dataclasses.replace(config, grip=grip, **sections)

@@ -11,8 +11,6 @@ from fingervib.labels import grip_label
 from fingervib.stages.mesh import fe_params
 
 PRESSURE_ORDER = {"constant": 0, "linear": 1}   # grip.soft_tissue_pressure → PreloadParams
-#: ``[contact]`` keys only the vibration model reads (``stages.sweep.model_inputs`` keys them)
-DYNAMIC_ONLY_CONTACT = ("covering",)
 
 
 def preload_inputs(config: Config) -> dict:
@@ -24,8 +22,7 @@ def preload_inputs(config: Config) -> dict:
             "materials": dataclasses.asdict(config.materials),
             "joints": dataclasses.asdict(config.joints),
             "palm_arm": dataclasses.asdict(config.palm_arm),
-            "contact": {k: v for k, v in dataclasses.asdict(config.contact).items()
-                        if k not in DYNAMIC_ONLY_CONTACT},
+            "contact": dataclasses.asdict(config.contact),
             "moment_ratio": [float(x) for x in config.grip.moment_ratio_dip_pip_mcp],
             "soft_tissue_pressure": config.grip.soft_tissue_pressure}
 

@@ -54,7 +54,6 @@ def model_inputs(config: Config, preset: str) -> dict:
          "preload": bool(config.grip.preload)}
     if config.grip.preload:
         d["preload_inputs"] = preload_inputs(config)
-        d["covering"] = config.contact.covering     # the linearisation's covering model
     return d
 
 
@@ -269,8 +268,7 @@ def model_factory_for(config: Config, mesh, preset: str, grip_N: float,
         state = preload_stage(config, mesh, preset, grip_N, cache,
                               also=tuple(config.grip.levels_N))
         materials, palm, joints, contact = fe_params(config)
-        model = linearise(state, mesh, materials, palm, joints, contact,
-                          covering=config.contact.covering)
+        model = linearise(state, mesh, materials, palm, joints, contact)
         model.meta["contact_model"] = "linearised about the moment-driven preload (sticking contact)"
         model.meta.setdefault("summary", {}).update(preload_summary(state),
                                                     preload_source=preload_source(
