@@ -321,8 +321,8 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
         cs = bonded_layer_springs(cs, xcur, areas, mesh.handle_radius_m, layer,
                                   covering_bulk_Pa)
         Kc, Cc = (_dense_on_dofs(n_fe, cdofs, cs[k]) for k in ("K", "C"))
-        B_K, B_C = (base.B_K + np.asarray(T.T @ _dense_column_on_dofs(n_fe, cdofs, cs[k]))
-                    for k in ("K", "C"))
+        B_K, B_C = (B + np.asarray(T.T @ _dense_column_on_dofs(n_fe, cdofs, cs[k]))
+                    for B, k in ((base.B_K, "K"), (base.B_C, "C")))
     else:
         Kc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["K"])
         Cc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["C"])

@@ -135,6 +135,13 @@ def test_bonded_layer_covering_is_wired_like_the_springs(grip_model, mesh, mater
         F = contact_force(m, rigid_translation_q(m, u), u)
         scale = np.abs(m.meta["contact"]["k_n"]).sum() * np.abs(u).max()
         assert np.abs(F).max() <= 1e-9 * scale           # round-off of N/m × m sums
+    # ... and in the equations of motion at any ω: the contact terms of Z(ω) q and of the
+    # right-hand side (B_K + iω B_C) u_h cancel, so both models leave the same residual
+    # (inertia, palm/ground links); a handle input with the wrong damping column would not
+    w = 2 * np.pi * 150.0
+    res = [m.dynamic_matrix(w) @ rigid_translation_q(m, u) - m.rhs(w) @ u for m in (lin_w, lin)]
+    force = np.abs(lin.rhs(w) @ u).max()
+    assert np.abs(res[1] - res[0]).max() <= 1e-9 * force
     for A in (lin.K0, lin.C):
         assert is_symmetric(A, 1e-10)
     K_static = lin.K0 + sum((K * float(np.real(w(0.0))) for K, w in lin.K_visco),
