@@ -38,7 +38,7 @@ def main(argv=None) -> int:
                     help="accepted targets (N); the paper's [10, 60] by default, wider to map "
                          "the trends below 10 N")
     ap.add_argument("--n-freq", type=int, default=60)
-    ap.add_argument("--soft-tissue-pressure", default=None, choices=["constant", "linear"],
+    ap.add_argument("--soft-tissue-pressure", default=None, choices=["constant", "linear", "crouzeix_raviart"],
                     help="element pressure of the soft tissue (config grip.soft_tissue_pressure)")
     ap.add_argument("--config", default=None,
                     help="TOML laid over the embedded default (as fingervib --config)")

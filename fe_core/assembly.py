@@ -43,7 +43,8 @@ from typing import Callable, Literal, Mapping, Sequence
 
 import numpy as np
 import scipy.sparse as sp
-from skfem import Basis, BilinearForm, ElementTetP1, ElementTetP2, ElementVector, MeshTet, asm
+from skfem import (Basis, BilinearForm, ElementTetCCR, ElementTetP1, ElementTetP2, ElementVector,
+                   MeshTet, asm)
 from skfem.helpers import ddot, div, dot, sym_grad
 
 from . import materials as mat
@@ -74,18 +75,25 @@ def unit_deviatoric(u, v, w):
     return 2.0 * (ddot(sym_grad(u), sym_grad(v)) - div(u) * div(v) / 3.0)
 
 
-def element(order: int) -> ElementVector:
-    """Vector Lagrange element on tets: order 1 → P1 (4 nodes), 2 → P2 (10 nodes)."""
+def element(order: int | str) -> ElementVector:
+    """Vector element on tets: order 1 → P1 (4 nodes), 2 → P2 (10 nodes), 'ccr' → the 3-D
+    Crouzeix–Raviart element (P2 + face and cell bubbles, 15 nodes, ``fe_core.solid_element``)."""
     if order == 1:
         return ElementVector(ElementTetP1())
     if order == 2:
         return ElementVector(ElementTetP2())
-    raise ValueError(f"element order must be 1 or 2, got {order}")
+    if order == "ccr":
+        return ElementVector(ElementTetCCR())
+    raise ValueError(f"element order must be 1, 2 or 'ccr', got {order!r}")
 
 
-def quadrature_orders(order: int) -> dict[str, int]:
-    """Minimal exact quadrature orders (polynomial degree integrated exactly) per form."""
-    return {"mass": 2 * order, "stiffness": 2 * (order - 1), "volumetric_mean": 0}
+def quadrature_orders(order: int | str) -> dict[str, int]:
+    """Minimal exact quadrature orders (polynomial degree integrated exactly) per form. CCR is
+    quartic (cell bubble), its gradients cubic: mass 8, stiffness 6; 'p1disc' (ψ div u) 4."""
+    if order == "ccr":
+        return {"mass": 8, "stiffness": 6, "volumetric_mean": 0, "p1disc": 4}
+    return {"mass": 2 * order, "stiffness": 2 * (order - 1), "volumetric_mean": 0,
+            "p1disc": 2}
 
 
 # ----------------------------------------------------------------------------------------------
@@ -217,12 +225,13 @@ def _group_basis(mesh, elem, idx, intorder, dofs):
     return Basis(mesh, elem, elements=idx, intorder=intorder, dofs=dofs, disable_doflocs=True)
 
 
-def _p1disc_volumetric(mesh, elem, idx, basis) -> sp.csr_matrix:
+def _p1disc_volumetric(mesh, elem, idx, basis, intorder: int = 2) -> sp.csr_matrix:
     """Σ_e G_eᵀ M_e⁻¹ G_e (multiply by K): ∫ (Π div u)(Π div v) dV with Π the L² projection
     on linear functions in each element (P2–P1disc with the pressure condensed), G_e[k, a] =
     ∫_e ψ_k div N_a, M_e[k, l] = ∫_e ψ_k ψ_l, ψ the element's barycentric coordinates. The
     small-strain limit of ``fe_core.hyperelastic``'s ``pressure_order=1`` (tested)."""
-    bq = _group_basis(mesh, elem, idx, 2, basis.dofs)           # degree 2: exact for ψ ψ, ψ div N
+    # degree 2 (P2) / 4 (CCR): exact for ψ ψ and ψ div N
+    bq = _group_basis(mesh, elem, idx, intorder, basis.dofs)
     X = np.asarray(bq.X)
     psi = np.vstack([1.0 - X.sum(axis=0), X])                    # (4, Q)
     dvg = np.stack([phi[0].grad[0, 0] + phi[0].grad[1, 1] + phi[0].grad[2, 2]
@@ -253,7 +262,8 @@ def assemble(mesh: MeshTet,
     element_group : (n_elements,) int, index into ``group_names`` for each tet.
     group_names : names of the groups; each name present in the mesh needs a material.
     materials : group name -> ``LinearElastic`` or ``MooneyRivlin`` (SI).
-    order : 1 (P1) or 2 (P2).
+    order : 1 (P1), 2 (P2) or 'ccr' (P2 + face and cell bubbles; with 'p1disc' the inf–sup
+        stable Crouzeix–Raviart pair of the soft tissue, issue 20).
     volumetric : 'full' (exact ∫ K div u div v), 'mean' (one-point rule = P2–P0 mixed,
         locking-free for nearly incompressible groups; identical to 'full' for P1) or
         'p1disc' (Mooney–Rivlin groups with the linear discontinuous pressure of the preload,
@@ -291,10 +301,10 @@ def assemble(mesh: MeshTet,
         tm = time.perf_counter()
         bk = _group_basis(mesh, elem, idx, q["stiffness"], basis.dofs)
         Kdev = shear * asm(unit_deviatoric, bk)
-        if volumetric == "p1disc" and order > 1 and isinstance(m, mat.MooneyRivlin):
-            Kvol = bulk * _p1disc_volumetric(mesh, elem, idx, basis)
+        if volumetric == "p1disc" and order != 1 and isinstance(m, mat.MooneyRivlin):
+            Kvol = bulk * _p1disc_volumetric(mesh, elem, idx, basis, q["p1disc"])
         else:
-            if volumetric in ("mean", "p1disc") and order > 1:
+            if volumetric in ("mean", "p1disc") and order != 1:
                 bk = _group_basis(mesh, elem, idx, q["volumetric_mean"], basis.dofs)
             Kvol = bulk * asm(unit_volumetric, bk)
         timings["mass"] += tm - ts

@@ -72,7 +72,8 @@ __all__ = ["linearise", "preloaded_fe", "preloaded_contact_springs"]
 
 
 def preloaded_fe(mesh, materials: Mapping, displacement_m: np.ndarray,
-                 rayleigh_volumetric: bool = True, pressure_order: int = 0):
+                 rayleigh_volumetric: bool = True, pressure_order: int = 0,
+                 element: str = "p2"):
     """``AssembledFE`` whose stiffness parts are the tangents at ``displacement_m``.
 
     M and C_rayleigh (and ``groups``) are the reference ones of ``fe_core.assembly.assemble``
@@ -83,21 +84,25 @@ def preloaded_fe(mesh, materials: Mapping, displacement_m: np.ndarray,
     (so the volumetric one-point rule of 'mean' is kept, as in ``fe_core.model``; the preload
     integrates them fully — bone is ~10⁶× stiffer than the tissue, so this only touches the
     HCT's locking, not the grip). DOF numbering: the
-    vector P2 basis of ``assemble``, which is 3·node + component of the scalar basis used by
-    ``fe_core.hyperelastic`` (checked).
+    vector P2 (or CCR, ``element``) basis of ``assemble``, which is 3·node + component of the
+    scalar basis used by ``fe_core.hyperelastic`` (checked). ``element='ccr'`` with
+    ``pressure_order=1`` is the Crouzeix–Raviart soft tissue (``fe_core.solid_element``): the
+    tangents are integrated with the static stage's degree-6 rule.
     """
-    from skfem import Basis, ElementTetP2
+    from .solid_element import scalar_basis, static_intorder
     used = {g: materials[g] for g in mesh.group_names if g in materials}
     sm = skfem_mesh(mesh)
     # the linear model of the same discretisation: M, Rayleigh C and (at u = 0) K equal
     # fe_core.model's with this volumetric term
     vol = "p1disc" if pressure_order == 1 else "mean"
-    fe = assemble(sm, mesh.element_group, mesh.group_names, used, order=2, volumetric=vol,
+    fe = assemble(sm, mesh.element_group, mesh.group_names, used,
+                  order="ccr" if element == "ccr" else 2, volumetric=vol,
                   rayleigh_volumetric=rayleigh_volumetric)
-    sbasis = Basis(sm, ElementTetP2(), intorder=2)
-    if not np.array_equal(fe.basis.nodal_dofs, 3 * sbasis.nodal_dofs[0][None, :]
-                          + np.arange(3)[:, None]):
-        raise RuntimeError("vector and scalar P2 DOF numberings differ")
+    sbasis = scalar_basis(sm, element, static_intorder(element))
+    for kind in ("nodal_dofs", "edge_dofs", "facet_dofs", "interior_dofs"):
+        v, sc = getattr(fe.basis, kind), getattr(sbasis, kind)
+        if v.size and not np.array_equal(v, 3 * sc[0][None, :] + np.arange(3)[:, None]):
+            raise RuntimeError(f"vector and scalar {element} DOF numberings differ ({kind})")
     u = np.asarray(displacement_m, dtype=float)
     if u.shape != (fe.n_dof,):
         raise ValueError(f"displacement has {u.shape} entries, expected ({fe.n_dof},)")
@@ -163,7 +168,8 @@ def finite_rotation_terms(state: PreloadState, mesh, materials: Mapping,
         return None, None
     setup = build_preload(mesh, materials, palm_arm, joints, contact,
                           PreloadParams(pressure_order=state.pressure_order,
-                                        contact_nodes=state.contact_nodes))
+                                        contact_nodes=state.contact_nodes,
+                                        element=state.element))
     prob = setup.problem
     if prob.rotations is None:
         return None, None
@@ -218,7 +224,7 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
             materials["covering"], normal_modulus_factor=contact.normal_modulus_factor,
             tangential_ratio=contact.tangential_ratio, thickness_m=contact.thickness_m)
     fe = preloaded_fe(mesh, materials, state.displacement_m, rayleigh_volumetric,
-                      pressure_order=state.pressure_order)
+                      pressure_order=state.pressure_order, element=state.element)
     t1 = time.perf_counter()
     view = SimpleNamespace(points=mesh.points, skin_facets=mesh.skin_facets,
                            node_sets=dict(mesh.node_sets, contact=np.zeros(0, dtype=np.int64)),
@@ -230,9 +236,9 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
 
     # --- contact springs at the deformed state ---------------------------------------------
     if state.contact_nodes == "p2" and contact_nodes == "active":
-        from skfem import Basis, ElementTetP2
         from .preload import skin_p2
-        skin = skin_p2(mesh, Basis(skfem_mesh(mesh), ElementTetP2(), intorder=0))
+        from .solid_element import scalar_basis
+        skin = skin_p2(mesh, scalar_basis(skfem_mesh(mesh), state.element, 0))
         pts, areas = skin.points_m, skin.areas_m2
     else:
         pts = np.asarray(mesh.points, dtype=float)
@@ -253,7 +259,8 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
     cs = preloaded_contact_springs(xcur, ids, areas, layer, tN,
                                    mesh.handle_radius_m + mesh.covering_thickness_m,
                                    contact.tangential_ratio)
-    # vector P2 DOF = 3·node + component for every node, midpoints included (preloaded_fe)
+    # vector DOF = 3·node + component for every node, midpoints (and CCR face centroids)
+    # included (preloaded_fe)
     cdofs = 3 * np.asarray(cs["node_ids"])[:, None] + np.arange(3)
     Kc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["K"])
     Cc = jt.block_diagonal_on_dofs(n_fe, cdofs, cs["C"])

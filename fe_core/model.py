@@ -184,7 +184,11 @@ def face_coupling(basis, nodes: np.ndarray, name: str, ref_point: np.ndarray) ->
     """All DOFs of an end-face node set slaved to ``ref_point``.
 
     P1: the nodes' DOFs. P2: also the edge-midpoint DOFs of edges whose two end nodes are in
-    the set (those edges lie on the face), so the whole face moves rigidly.
+    the set (those edges lie on the face), so the whole face moves rigidly. CCR
+    (``fe_core.solid_element``): also the face-centroid DOFs of the facets whose three nodes
+    are in the set. The CCR basis is nodal at those 15 points, so a rigid motion is the field
+    with every coupled DOF at the rigid motion of its location (``doflocs``); leaving the face
+    DOFs free would let the face bubble deform a "rigid" face.
     """
     from .assembly import dof_components
     nodes = np.unique(np.asarray(nodes, dtype=np.int64))
@@ -196,6 +200,11 @@ def face_coupling(basis, nodes: np.ndarray, name: str, ref_point: np.ndarray) ->
         inset[nodes] = True
         e = np.flatnonzero(inset[basis.mesh.edges].all(axis=0))
         dofs.append(basis.edge_dofs[:, e].T.ravel())
+    if basis.facet_dofs.size:
+        inset = np.zeros(basis.mesh.nvertices, dtype=bool)
+        inset[nodes] = True
+        fa = np.flatnonzero(inset[basis.mesh.facets].all(axis=0))
+        dofs.append(basis.facet_dofs[:, fa].T.ravel())
     dofs = np.concatenate(dofs)
     return jt.RigidCoupling(name, dofs, dof_components(basis)[dofs],
                             np.asarray(basis.doflocs[:, dofs].T), np.asarray(ref_point, float))

@@ -87,8 +87,9 @@ class GripConfig:
     moment_ratio_dip_pip_mcp: tuple[float, float, float] = (0.3, 1.0, 3.0)
     preload: bool = True  # true: linearise about the static grip (the paper); false: undeformed pose
     # soft-tissue pressure per element in the preload and its linearisation: "constant"
-    # (P2–P0) or "linear" (P2–P1disc); see fe_core.hyperelastic
-    soft_tissue_pressure: Literal["constant", "linear"] = "constant"
+    # (P2–P0), "linear" (P2–P1disc) or "crouzeix_raviart" (linear discontinuous pressure on
+    # P2 + face and cell bubbles, every solid; fe_core.solid_element); see fe_core.hyperelastic
+    soft_tissue_pressure: Literal["constant", "linear", "crouzeix_raviart"] = "constant"
     # serve a grip level from fingervib/preload_states when a state of exactly this config,
     # preset, grip and mesh is shipped and is an equilibrium of the current code (it is
     # re-checked); false: always run the flexion ramp

@@ -96,6 +96,10 @@ class PreloadParams:
     grip_rtol            root-search tolerance on the grip force (0.5 %)
     pressure_order       soft-tissue pressure per element: 0 constant (P2–P0, default), 1
                          linear discontinuous (P2–P1disc); ``fe_core.hyperelastic``
+    element              displacement element of the solids: 'p2' (default) or 'ccr' (the 3-D
+                         Crouzeix–Raviart element, P2 + face and cell bubbles,
+                         ``fe_core.solid_element``; with ``pressure_order`` 1 the inf–sup
+                         stable P2+–P1disc pair of issue 20)
     contact_nodes        skin nodes the contact acts on: 'p2' (every node of the quadratic
                          skin facets, ``SkinP2``; default) or 'vertices' (the P1 nodes only,
                          whose P2 midpoints sink through the covering: ``skin_overclosure_m``)
@@ -120,6 +124,7 @@ class PreloadParams:
     grip_rtol: float = 0.005
     max_root_iterations: int = 15
     pressure_order: int = 0
+    element: str = "p2"
     contact_nodes: str = "p2"
     newton: NewtonOptions = field(default_factory=_default_newton)
     backend: str = "auto"
@@ -137,6 +142,8 @@ class PreloadParams:
                 and self.stall_flexion_rad > 0 and self.stall_grip_rtol > 0):
             raise ValueError("need 0 < grip_peak_drop < 0.5, stall_steps ≥ 2, "
                              "stall_flexion_rad > 0 and stall_grip_rtol > 0")
+        if self.element not in ("p2", "ccr"):
+            raise ValueError(f"element {self.element!r}: 'p2' or 'ccr'")
         if not 0 < self.grip_rtol < 0.1:
             raise ValueError(f"grip_rtol {self.grip_rtol} must be in (0, 0.1)")
         if not (self.penalty_factor > 0 and self.contact_onset_m >= 0

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 
 from ..hyperelastic import ElementGroup, deformation_gradient, mean_pressure
-from ..model import skfem_mesh
 from .params import JOINT_ORDER
 from .problem import p2_node_segment, skin_p2
 
@@ -20,18 +19,26 @@ def min_principal_log_strain(group: ElementGroup, u: np.ndarray) -> np.ndarray:
 
 
 def _deformation_gradient_on_mesh(mesh, displacement_m: np.ndarray, intorder: int) -> np.ndarray:
-    """F (E, Q, 3, 3) of the P2 displacement field (DOF 3·node + component on scikit-fem's P2
-    numbering, as ``PreloadState.displacement_m``) at degree-``intorder`` quadrature points."""
-    from skfem import Basis, ElementTetP2, ElementVector
-
+    """F (E, Q, 3, 3) of the P2 or CCR displacement field (DOF 3·node + component on
+    scikit-fem's numbering, as ``PreloadState.displacement_m``; the element is told by its
+    length, ``fe_core.solid_element.element_of_size``) at degree-``intorder`` quadrature
+    points."""
     from ..mesh import to_skfem
-    basis = Basis(to_skfem(mesh), ElementVector(ElementTetP2()), intorder=intorder)
+    from ..solid_element import element_of_size, scalar_basis
+    sm = to_skfem(mesh)
     u = np.asarray(displacement_m, dtype=float)
-    if u.shape != (basis.N,):
-        raise ValueError(f"displacement has {u.size} DOFs, the P2 mesh {basis.N}")
+    basis = scalar_basis(sm, element_of_size(sm, u.size), intorder, vector=True)
     G = basis.interpolate(u).grad                  # (3, 3, E, Q): ∂u_i/∂X_J
     F = np.eye(3)[:, :, None, None] + G
     return np.moveaxis(F, (0, 1), (-2, -1))
+
+
+def _skin_basis(mesh, n_dof: int, intorder: int = 0):
+    """Scalar basis (P2 or CCR, by the displacement length ``n_dof``) for ``skin_p2``."""
+    from ..mesh import to_skfem
+    from ..solid_element import element_of_size, scalar_basis
+    sm = to_skfem(mesh)
+    return scalar_basis(sm, element_of_size(sm, n_dof), intorder)
 
 
 def element_min_principal_log_strain(mesh, displacement_m: np.ndarray) -> np.ndarray:
@@ -54,10 +61,7 @@ def skin_overclosure_m(mesh, displacement_m: np.ndarray) -> dict:
     shipped states: vertices 0.16 / 0.38 mm, midpoints 2.8 / 5.0 mm at 15 / 50 N (the handle
     itself begins 1.5 mm inside R); default preset at 15 N: 0.13 vs 1.8 mm.
     """
-    from skfem import Basis, ElementTetP2
-
-    from ..mesh import to_skfem
-    basis = Basis(to_skfem(mesh), ElementTetP2(), intorder=1)
+    basis = _skin_basis(mesh, np.size(displacement_m), 1)
     skin = skin_p2(mesh, basis)
     nodes = np.unique(skin.facets)
     u = np.asarray(displacement_m, dtype=float).reshape(-1, 3)
@@ -67,6 +71,7 @@ def skin_overclosure_m(mesh, displacement_m: np.ndarray) -> dict:
     R = mesh.handle_radius_m + mesh.covering_thickness_m
     over = R - np.hypot(x[:, 0], x[:, 1])
     vert = nodes < len(mesh.points)
+    # CCR: the face-centroid nodes count with the midpoints (the non-vertex skin nodes)
     return {"vertices": float(over[vert].max()), "midpoints": float(over[~vert].max())}
 
 
@@ -108,8 +113,7 @@ def element_mean_pressure(group: ElementGroup, full: np.ndarray) -> np.ndarray:
 def contact_node_positions(mesh, state) -> tuple[np.ndarray, np.ndarray]:
     """(current positions (k, 3) m, segment index (k,)) of a state's contact candidates, for
     either contact-node set (P2 midpoints included when ``state.contact_nodes == 'p2'``)."""
-    from skfem import Basis, ElementTetP2
-    basis = Basis(skfem_mesh(mesh), ElementTetP2(), intorder=0)
+    basis = _skin_basis(mesh, np.size(state.displacement_m))
     ids = np.asarray(state.contact_node_ids, dtype=int)
     pts = skin_p2(mesh, basis).points_m
     u = np.asarray(state.displacement_m, dtype=float).reshape(-1, 3)

@@ -168,16 +168,27 @@ class SkinP2:
 
 
 def skin_p2(mesh, basis) -> SkinP2:
-    """``SkinP2`` of a finger mesh and its scalar P2 skfem basis."""
+    """``SkinP2`` of a finger mesh and its scalar P2 or CCR skfem basis (``points_m`` then has
+    one entry per basis node, = DOF // 3).
+
+    CCR (``fe_core.solid_element``): the skin facets also carry their face-bubble node at the
+    centroid, which is a contact node too, for the reason the midpoints are: without contact it
+    is free to sag into the handle (the trace of CCR on a face is P2 plus the cubic bubble). The
+    areas are then the weights of the 7-point rule on those nodes (vertex A/20, midpoint 2A/15,
+    centroid 9A/20: positive, exact for cubics on the face, so a uniform pressure gives the exact
+    force and moment); ``facets`` splits the central sub-triangle at the centroid (for the
+    node normals of the candidate search, not for the areas)."""
     pts1 = np.asarray(mesh.points, dtype=float)
     sm = basis.mesh
-    if basis.N != sm.p.shape[1] + sm.edges.shape[1] or not np.array_equal(
-            np.asarray(basis.nodal_dofs[0]), np.arange(sm.p.shape[1])):
-        raise RuntimeError("unexpected P2 numbering: vertices first, then one DOF per edge")
+    nv, ne = sm.p.shape[1], sm.edges.shape[1]
+    ccr = basis.N == nv + ne + sm.facets.shape[1] + sm.t.shape[1]
+    if not (basis.N == nv + ne or ccr) or not np.array_equal(
+            np.asarray(basis.nodal_dofs[0]), np.arange(nv)):
+        raise RuntimeError("unexpected P2/CCR numbering: vertices first, then one DOF per edge")
     edges = np.sort(np.asarray(sm.edges), axis=0)
     edge_dof = np.asarray(basis.edge_dofs[0])
     lookup = {(int(a), int(b)): int(d) for a, b, d in zip(edges[0], edges[1], edge_dof)}
-    pts = np.empty((basis.N, 3))
+    pts = np.zeros((basis.N, 3))
     pts[:len(pts1)] = pts1
     pts[edge_dof] = 0.5 * (pts1[edges[0]] + pts1[edges[1]])
     f = np.asarray(mesh.skin_facets, dtype=np.int64)[:, :3]
@@ -188,9 +199,24 @@ def skin_p2(mesh, basis) -> SkinP2:
 
     a, b, c = f[:, 0], f[:, 1], f[:, 2]
     ab, bc, ca = mid(a, b), mid(b, c), mid(c, a)
+    if not ccr:
+        sub = np.concatenate([np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1),
+                              np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)])
+        return SkinP2(points_m=pts, facets=sub, areas_m2=jt.nodal_tributary_areas(pts, sub))
+    from ..solid_element import facet_index
+    fc = np.asarray(basis.facet_dofs[0])[facet_index(sm, f)]
+    pts[np.asarray(basis.facet_dofs[0])] = np.asarray(sm.p)[:, np.asarray(sm.facets)].mean(
+        axis=1).T
+    pts[np.asarray(basis.interior_dofs[0])] = np.asarray(sm.p)[:, np.asarray(sm.t)].mean(
+        axis=1).T
     sub = np.concatenate([np.stack([a, ab, ca], 1), np.stack([ab, b, bc], 1),
-                          np.stack([ca, bc, c], 1), np.stack([ab, bc, ca], 1)])
-    return SkinP2(points_m=pts, facets=sub, areas_m2=jt.nodal_tributary_areas(pts, sub))
+                          np.stack([ca, bc, c], 1), np.stack([ab, bc, fc], 1),
+                          np.stack([bc, ca, fc], 1), np.stack([ca, ab, fc], 1)])
+    A = 0.5 * np.linalg.norm(np.cross(pts1[b] - pts1[a], pts1[c] - pts1[a]), axis=1)
+    nodes = np.concatenate([a, b, c, ab, bc, ca, fc])
+    w = np.concatenate([np.tile(A / 20.0, 3), np.tile(2.0 * A / 15.0, 3), 9.0 * A / 20.0])
+    areas = np.bincount(nodes, weights=w, minlength=basis.N)
+    return SkinP2(points_m=pts, facets=sub, areas_m2=areas)
 
 
 def p2_node_segment(mesh, basis) -> np.ndarray:
@@ -382,7 +408,7 @@ class PreloadSetup:
     joints: JointParams
     contact_layer: jt.CoveringLayer
     params: PreloadParams
-    basis: object                      # scalar P2 skfem basis (vector DOF = 3 node + c)
+    basis: object                      # scalar P2/CCR skfem basis (vector DOF = 3 node + c)
     groups: list[ElementGroup]
     T: sp.csr_matrix                   # (n_unknowns, n_q): [u_fe; p̂] = T q
     n_fe: int
@@ -441,22 +467,23 @@ def build_preload(mesh, materials: Mapping, palm_arm: PalmArmParams = PalmArmPar
                   joints: JointParams = JointParams(),
                   contact: CoveringSpringParams = CoveringSpringParams(),
                   params: PreloadParams = PreloadParams()) -> PreloadSetup:
-    """Element groups (P2), reduction T, contact candidates and lumped springs of the grip.
+    """Element groups (P2 or CCR, ``params.element``), reduction T, contact candidates and
+    lumped springs of the grip.
 
     materials: group name → material for every group of the mesh (e.g.
     ``config.materials.as_dict()``); a 'covering' entry, if given, overrides ``contact``'s
     covering constants (``CoveringSpringParams.from_covering``).
     """
-    from skfem import Basis, ElementTetP2, ElementVector
     from ..mesh import contact_candidates
+    from ..solid_element import scalar_basis, static_intorder
     t0 = time.perf_counter()
     if "covering" in materials and isinstance(materials["covering"], MooneyRivlin):
         contact = CoveringSpringParams.from_covering(
             materials["covering"], normal_modulus_factor=contact.normal_modulus_factor,
             tangential_ratio=contact.tangential_ratio, thickness_m=contact.thickness_m)
     sm = skfem_mesh(mesh)
-    basis = Basis(sm, ElementTetP2(), intorder=2)
-    vbasis = Basis(sm, ElementVector(ElementTetP2()), intorder=0)
+    basis = scalar_basis(sm, params.element, static_intorder(params.element))
+    vbasis = scalar_basis(sm, params.element, 0, vector=True)
     n_fe = 3 * basis.N
     eg = np.asarray(mesh.element_group)
     groups, soft_idx = [], []

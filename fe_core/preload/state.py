@@ -78,6 +78,8 @@ class PreloadState:
     pressure_order: int = 0             # soft-tissue pressure of the solve (PreloadParams);
                                         # 0 for files written before it was stored
     contact_nodes: str = "vertices"     # PreloadParams.contact_nodes of the solve
+    element: str = "p2"                 # PreloadParams.element of the solve (DOF layout of
+                                        # q and displacement_m); 'p2' for older files
 
     @property
     def max_joint_rotation_rad(self) -> float:
@@ -194,7 +196,7 @@ def _make_state(setup: PreloadSetup, q: np.ndarray, s: float, cstate, history: C
         uncovered_min_gap_m=_uncovered_min_gap(setup, u),
         mean_flexion_rad=float(np.dot(r, phi) / r.sum()),
         pressure_order=int(setup.params.pressure_order),
-        contact_nodes=str(setup.params.contact_nodes))
+        contact_nodes=str(setup.params.contact_nodes), element=str(setup.params.element))
 
 
 def _uncovered_min_gap(setup: PreloadSetup, u: np.ndarray) -> float:
@@ -320,6 +322,9 @@ def equilibrium_check(setup: PreloadSetup, state: PreloadState) -> dict:
     if state.pressure_order != setup.params.pressure_order:
         raise ValueError(f"preload state was solved with pressure order {state.pressure_order}, "
                          f"the setup uses {setup.params.pressure_order}")
+    if state.element != setup.params.element:
+        raise ValueError(f"preload state was solved on {state.element!r} elements, the setup "
+                         f"uses {setup.params.element!r}")
     n_q = setup.T.shape[1]
     if np.shape(state.q) != (n_q,):
         raise ValueError(f"preload state has {np.size(state.q)} unknowns, the setup {n_q}")

@@ -10,7 +10,11 @@ from fingervib.config import Config
 from fingervib.labels import grip_label
 from fingervib.stages.mesh import fe_params
 
-PRESSURE_ORDER = {"constant": 0, "linear": 1}   # grip.soft_tissue_pressure → PreloadParams
+#: grip.soft_tissue_pressure → PreloadParams (pressure_order, element). The value is part of
+#: the cache key (``preload_inputs``), so a "crouzeix_raviart" request never meets a P2 state
+#: (shipped or cached), whose DOF layout it could not even read
+SOFT_TISSUE = {"constant": (0, "p2"), "linear": (1, "p2"), "crouzeix_raviart": (1, "ccr")}
+PRESSURE_ORDER = {k: v[0] for k, v in SOFT_TISSUE.items()}
 
 
 def preload_inputs(config: Config) -> dict:
@@ -54,7 +58,8 @@ def preload_setup(config: Config, mesh):
     params = PreloadParams(moment_ratio=tuple(config.grip.moment_ratio_dip_pip_mcp),
                            friction_coefficient=config.contact.friction_coefficient,
                            backend=config.solver.backend,
-                           pressure_order=PRESSURE_ORDER[config.grip.soft_tissue_pressure],
+                           pressure_order=SOFT_TISSUE[config.grip.soft_tissue_pressure][0],
+                           element=SOFT_TISSUE[config.grip.soft_tissue_pressure][1],
                            contact_nodes=config.contact.nodes)
     return build_preload(mesh, materials, palm, joints, contact, params)
 
