@@ -50,7 +50,9 @@ projection changes nothing and P2–P1disc *is* plain P2, which locks: cantileve
 both to 1e-6 (``tests/fe_core/test_mixed_forms.py``); on the distal segment at 1 kHz |u| 1.51
 on coarse against full integration's 1.43 and P2–P0's 0.34, and still 2–4.5× off and moving
 20–40 % per refinement on the finer presets (``bench/bench_mixed_forms.py``). It is kept as an
-option (``[grip] soft_tissue_pressure``), not the default; a stable replacement is issue 20.
+option (``[grip] soft_tissue_pressure``), not the default. The stable replacement (issue 20)
+is the same ``pressure_order=1`` u–p group on the CCR basis (P2 + face and cell bubbles,
+``fe_core.solid_element``; ``soft_tissue_pressure = "crouzeix_raviart"``, opt-in).
 
 The pressure is p = U'(θ) (Pa, positive in tension). On P1 the element-constant pressure is
 plain P1 (J is element-constant) and locks: a K/μ = 10⁵ cantilever reaches 1.6 % of the
@@ -157,7 +159,9 @@ def element_group(basis, material, elements: np.ndarray | None = None,
                   formulation: Formulation | None = None, kinematics: Kinematics = "svk",
                   name: str = "", pressure_dof_offset: int | None = None,
                   pressure_order: int = 0) -> ElementGroup:
-    """Build an ElementGroup from a *scalar* skfem ``Basis`` (ElementTetP1 or ElementTetP2).
+    """Build an ElementGroup from a *scalar* skfem ``Basis`` (ElementTetP1, ElementTetP2 or
+    ElementTetCCR: with ``pressure_order=1`` the last is the inf–sup stable 3-D
+    Crouzeix–Raviart soft tissue, ``fe_core.solid_element``; its basis needs intorder 6).
 
     ``elements`` selects a subset of the basis' elements (e.g. one material group). The default
     formulation is mean dilatation for Mooney–Rivlin and displacement for linear elastic.
