@@ -59,6 +59,26 @@ def test_zero_preload_equals_linear_model(mesh, materials, setup, pressure_order
     assert (lin.Cp != ref.Cp).nnz == 0
 
 
+def test_zero_preload_equals_linear_model_on_crouzeix_raviart(mesh, materials):
+    """The same identity on the 3-D Crouzeix–Raviart element (``PreloadParams(element='ccr',
+    pressure_order=1)``): the linearisation's tangents (degree-6 rule, pressure condensed per
+    element), its end-face coupling with the face-centre DOFs and its T equal
+    fe_core.model's on ``order='ccr'``, ``volumetric='p1disc'``."""
+    ccr = build_preload(mesh, materials, params=PreloadParams(element="ccr", pressure_order=1))
+    state = zero_state(ccr)
+    assert state.element == "ccr"
+    lin = linearise(state, mesh, materials, contact_nodes="tied")
+    ref = build_linear_model(mesh, materials, order="ccr", volumetric="p1disc")
+    p2 = build_linear_model(mesh, materials, order=2, volumetric="mean")
+    assert lin.n_dof == ref.n_dof > 2 * p2.n_dof
+    assert _rel(lin.K0, ref.K0) <= 1e-8
+    assert _rel(lin.M, ref.M) <= 1e-8
+    assert _rel(lin.C, ref.C) <= 1e-8
+    for (A, _), (B, _) in zip(lin.K_visco, ref.K_visco):
+        assert _rel(A, B) <= 1e-8
+    assert np.linalg.norm(lin.B_K - ref.B_K) <= 1e-8 * np.linalg.norm(ref.B_K)
+
+
 def _negative_eigenvalues(A) -> int:
     """Inertia: number of negative eigenvalues of a real symmetric sparse matrix (PARDISO LDLᵀ,
     matrix type −2)."""
