@@ -83,7 +83,7 @@ def plot_strain_cross_section(path: Path, mesh, displacement_m: np.ndarray,
 
     pts = np.asarray(mesh.points, float)
     n = pts.shape[0]
-    x = pts + np.asarray(displacement_m, float).reshape(-1, 3)[:n]   # P2 vertex DOFs = nodes
+    x = pts + np.asarray(displacement_m, float).reshape(-1, 3)[:n]   # P2/CCR vertex DOFs = nodes
     z0 = 0.5 * (pts[:, 2].min() + pts[:, 2].max())
     cut, polys = tet_plane_section(pts, np.asarray(mesh.tets), z0)
     verts = []

@@ -49,7 +49,7 @@ def write_preload_vtu(path: Path, mesh, state, log_strain_min=None) -> Path:
     from fe_core.mesh import to_meshio
     from fe_core.preload import element_min_principal_log_strain
     n = mesh.points.shape[0]
-    u = np.asarray(state.displacement_m).reshape(-1, 3)[:n]  # P2 vertex DOFs = mesh nodes
+    u = np.asarray(state.displacement_m).reshape(-1, 3)[:n]  # P2 and CCR: vertex DOFs first = mesh nodes
     p = np.zeros(n)
     ids = np.asarray(state.contact_node_ids, int)
     vert = ids < n
