@@ -33,6 +33,12 @@ proximal): P2–P0 (shipped state, 20 022 DOF) 278 Hz / 2.47, 175 Hz / 3.89, 80 
 85 Hz / 3.45 (linearise 91 s, sweep 485 s, load 10.9). Unloaded (linear, tied contact, 40
 direct solves 20–1000 Hz) the two agree: P2–P0 34 / 60 / 44 Hz, CCR 32 / 59 / 47 Hz. The
 CCR middle segment's T is flat (2.1–2.4 from 90 to 350 Hz) where P2–P0's peaks at 175 Hz.
+The cause is the volumetric Rayleigh damping β K_vol (reference, 2 GPa bulk), not the
+stiffness: linearised with ``rayleigh_volumetric=False`` (24 direct solves 60–450 Hz) the two
+agree, peak T distal 2.44 / 2.46 at 121 / 132 Hz, middle 7.14 / 6.42 at 132 Hz, proximal
+3.44 / 3.41 at 93 Hz (P2–P0 / CCR). A vibration about the compressed state is isochoric in the
+current configuration, so it has reference dilatation, which β K_vol damps on every
+constraint of the pressure space: four per element with P1disc, one with P0.
 """
 from __future__ import annotations
 
