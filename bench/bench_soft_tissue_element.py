@@ -3,6 +3,7 @@
 
     python bench/bench_soft_tissue_element.py --preset coarse STATE.npz [STATE.npz ...]
     python bench/bench_soft_tissue_element.py --preset coarse --sweep STATE.npz ...
+    python bench/bench_soft_tissue_element.py --direct 60 450 24 --no-volumetric-damping ST.npz
 
 Per state (``fe_core.preload.PreloadState`` files: a shipped one, or bench/bench_preload.py's
 ``--out``): its element (P2 / CCR, by the displacement's length), grip, soft-tissue det F range
@@ -34,7 +35,8 @@ proximal): P2–P0 (shipped state, 20 022 DOF) 278 Hz / 2.47, 175 Hz / 3.89, 80 
 direct solves 20–1000 Hz) the two agree: P2–P0 34 / 60 / 44 Hz, CCR 32 / 59 / 47 Hz. The
 CCR middle segment's T is flat (2.1–2.4 from 90 to 350 Hz) where P2–P0's peaks at 175 Hz.
 The cause is the volumetric Rayleigh damping β K_vol (reference, 2 GPa bulk), not the
-stiffness: linearised with ``rayleigh_volumetric=False`` (24 direct solves 60–450 Hz) the two
+stiffness: linearised with ``rayleigh_volumetric=False`` (``--direct 60 450 24
+--no-volumetric-damping``, load 9–12) the two
 agree, peak T distal 2.44 / 2.46 at 121 / 132 Hz, middle 7.14 / 6.42 at 132 Hz, proximal
 3.44 / 3.41 at 93 Hz (P2–P0 / CCR). A vibration about the compressed state is isochoric in the
 current configuration, so it has reference dilatation, which β K_vol damps on every
@@ -69,6 +71,21 @@ def state_row(mesh, st) -> dict:
             "it": st.newton_iterations, "steps": st.n_steps, "wall": st.wall_time_s}
 
 
+def direct_rows(mesh, st, cfg, band, rayleigh_volumetric) -> dict:
+    """T per segment on ``band`` = (f_min, f_max, n) log-spaced direct solves."""
+    from fe_core.geometry import SEGMENTS
+    from fe_core.harmonic import solve_harmonic, transmissibility
+    from fe_core.linearise import linearise
+    from fingervib.stages import mesh as st_mesh
+    materials, palm, joints, contact = st_mesh.fe_params(cfg)
+    model = linearise(st, mesh, materials, palm, joints, contact,
+                      rayleigh_volumetric=rayleigh_volumetric)
+    f = np.geomspace(band[0], band[1], int(band[2]))
+    fr = solve_harmonic(model, f, progress=False)
+    e = np.asarray(cfg.excitation.direction, complex)
+    return f, {s: transmissibility(fr.point(s), e) for s in SEGMENTS}
+
+
 def sweep_row(mesh, st, cfg) -> dict:
     from fe_core.geometry import SEGMENTS
     from fe_core.linearise import linearise
@@ -94,6 +111,10 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", default="coarse")
     ap.add_argument("--cache", default=".cache/bench_preload", help="mesh cache")
     ap.add_argument("--sweep", action="store_true")
+    ap.add_argument("--direct", type=float, nargs=3, metavar=("F_MIN", "F_MAX", "N"),
+                    help="also print T per segment from N direct solves on this band")
+    ap.add_argument("--no-volumetric-damping", action="store_true",
+                    help="--direct: linearise with rayleigh_volumetric=False (β on K_dev only)")
     args = ap.parse_args(argv)
     from fe_core.mesh import MESH_PRESETS, cached_mesh
     from fe_core.preload import PreloadState
@@ -119,6 +140,11 @@ def main(argv=None) -> int:
             print(f"    RB sweep ({s['n_dof']} DOF): {txt}; linearise {s['t_lin']:.0f} s, "
                   f"sweep {s['t_sweep']:.0f} s, RB vs direct {s['rb_err']:.3f} % of peak, "
                   f"load {s['load']:.2f}", flush=True)
+        if args.direct:
+            f, T = direct_rows(mesh, st, cfg, args.direct, not args.no_volumetric_damping)
+            print("    f_Hz     " + " ".join(f"{x:5.0f}" for x in f))
+            for k, v in T.items():
+                print(f"    {k:8s} " + " ".join(f"{x:5.2f}" for x in v), flush=True)
     print(f"load average at end {os.getloadavg()[0]:.2f}")
     return 0
 
