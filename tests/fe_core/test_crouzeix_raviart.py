@@ -138,7 +138,6 @@ def test_ccr_face_coupling_moves_the_face_rigidly():
     T, free = jt.rigid_coupling_transform(vb.N, [c])
     g = np.array([1e-4, -2e-4, 3e-4, 0.02, -0.01, 0.03])
     u = T @ np.concatenate([np.zeros(free.size), g])
-    fb = Basis(sm, ElementVector(ElementTetCCR()), intorder=4)
     from skfem import FacetBasis
     fbas = FacetBasis(sm, ElementVector(ElementTetCCR()), facets=on_face, intorder=4)
     x = np.asarray(fbas.global_coordinates().value)          # (3, F, Q)
@@ -146,7 +145,6 @@ def test_ccr_face_coupling_moves_the_face_rigidly():
                                             ).reshape(x.shape[2], x.shape[1], 3).T
     val = np.asarray(fbas.interpolate(u).value)
     assert np.abs(val - rigid).max() <= 1e-12 * np.abs(rigid).max()
-    del fb
 
 
 def test_ccr_skin_areas_are_the_seven_point_rule(coarse):
