@@ -168,6 +168,22 @@ def _sparse_times(A: sp.spmatrix, X: np.ndarray) -> np.ndarray:
     return A @ X
 
 
+def _herm_times(V: np.ndarray, X: np.ndarray) -> np.ndarray:
+    """V^H X without forming conj(V) (an n × r copy): conj(Vᵀ conj(X)), the conjugates of the
+    small factors only."""
+    if not np.iscomplexobj(V):
+        return V.T @ X
+    return (V.T @ np.conj(X)).conj()
+
+
+def _append_rows(old, new):
+    return new if old is None or old.shape[1] == 0 else np.concatenate([old, new], axis=1)
+
+
+def _append_cols(old, new):
+    return new if old is None or old.shape[2] == 0 else np.concatenate([old, new], axis=2)
+
+
 def _weights(terms, w, order=0) -> np.ndarray:
     """(n_term, n_freq) complex weights (or their derivatives) at ω = w (array)."""
     w = np.atleast_1d(np.asarray(w, float))
@@ -194,13 +210,13 @@ def orthonormal_extension(V: np.ndarray, X: np.ndarray, rank_rtol: float = 1e-10
         return X
     for _ in range(2):
         if V.shape[1]:
-            X -= V @ (V.conj().T @ X)
+            X -= V @ _herm_times(V, X)
     Q, R, _ = sla.qr(X, mode="economic", pivoting=True)
     d = np.abs(np.diag(R))
     keep = int(np.sum(d > rank_rtol))
     Q = Q[:, :keep]
     if V.shape[1] and keep:   # QR's own round-off: one more pass against V and within Q
-        Q -= V @ (V.conj().T @ Q)
+        Q -= V @ _herm_times(V, Q)
         Q, _ = np.linalg.qr(Q)
     return Q
 
@@ -296,6 +312,8 @@ class ReducedBasisSweep:
     rank_rtol: float = 1e-10
     progress: bool = False
     points_per_step: int = 1
+    initial_Hz: tuple | None = None
+    n_greedy_trial: int | None = None
     # filled by reduce()
     trace: list = field(default_factory=list, init=False)
     expansion_Hz: list = field(default_factory=list, init=False)
@@ -327,11 +345,10 @@ class ReducedBasisSweep:
         dt = float if self.real_basis else complex
         self.V = np.zeros((n, 0), dt)
         self.W = np.zeros((n, 0), float if self.real_dual_basis else complex)
-        self.AV = [np.zeros((n, 0), dt) for _ in self.ops]   # images A_i V
-        self.AW = [np.zeros((n, 0), self.W.dtype) for _ in self.ops]
         self._fact = None
         self._qr = None
         self._derivative_cache: dict = {}
+        self._full_grid = not self.n_greedy_trial
 
     def _output_terms(self) -> list:
         """[(C_k sparse (p, n), χ_k)]: the outputs' state part Σ χ_k(ω) C_k u."""
@@ -401,44 +418,56 @@ class ReducedBasisSweep:
         Psi = np.hstack(Psi)
         newW = orthonormal_extension(self.W, np.hstack([Psi.real, Psi.imag])
                                      if self.real_dual_basis else Psi, self.rank_rtol)
+        self.expansion_Hz.append(float(f_Hz))
+        self._extend_projections(newV, newW)
+
+    def _extend_projections(self, newV: np.ndarray, newW: np.ndarray) -> None:
+        """Append the basis vectors newV (to V) and newW (to W) and extend every reduced
+        quantity the trial-grid evaluations use by their rows and columns only.
+
+        Only the images A_i newV, A_i newW of the new vectors are formed, and not kept: every
+        A_i is real symmetric (checked in ``__post_init__``), so V^H A_i V is Hermitian (its new
+        rows are the conjugate transpose of its new columns' old part) and the new rows of
+        Wᵀ A_i V are (A_i newW)ᵀ V. Why: the images of the whole basis, kept per term, were
+        6 × n × r complex numbers (1.5 GB at 790 columns on the coarse finger, 3× that on
+        default) and re-stacking them at every point cost more than the projections."""
         r0, d0 = self.V.shape[1], self.W.shape[1]
         self.V = np.hstack([self.V, newV])
         self.W = np.hstack([self.W, newW])
-        self.AV = [np.hstack([AV, _sparse_times(A, newV)]) for AV, (A, _) in zip(self.AV, self.ops)]
-        self.AW = [np.hstack([AW, _sparse_times(A, newW)]) for AW, (A, _) in zip(self.AW, self.ops)]
-        self.expansion_Hz.append(float(f_Hz))
-        self._project(r0, d0)
-
-    @staticmethod
-    def _extend(old, L, LA, r0: int, c0: int) -> np.ndarray:
-        """[L^H (A_i R)] per term (LA: the images A_i R) with the block [:r0, :c0] taken from ``old`` (the previous basis'
-        product): only the new rows and columns are computed, n·r·k instead of n·r² per term.
-        Why: with six inputs the basis reaches ~600 columns, and recomputing V^H A_i V from
-        scratch after each expansion point cost more than the factorisation (17 s of a 58 s
-        step, coarse finger)."""
-        out = np.zeros((len(LA),) + (L.shape[1], LA[0].shape[1]),
-                       np.result_type(L, LA[0]))
-        for t, AR in enumerate(LA):
-            if old is not None and r0 and c0:
-                out[t, :r0, :c0] = old[t]
-            out[t, :, c0:] = L.conj().T @ AR[:, c0:]
-            if r0 < L.shape[1] and c0:
-                out[t, r0:, :c0] = L[:, r0:].conj().T @ AR[:, :c0]
-        return out
-
-    def _project(self, r0: int = 0, d0: int = 0):
-        """Reduced matrices per term (the only thing the trial-grid evaluations use), extended
-        by the rows and columns of the basis vectors past r0 (V) and d0 (W)."""
-        Vh, Wt = self.V.conj().T, self.W.T
-        self.Ar = self._extend(getattr(self, "Ar", None), self.V, self.AV, r0, r0)
-        self.Aw = self._extend(getattr(self, "Aw", None), self.W, self.AW, d0, d0)
-        # Wᵀ A_i V = (W̄)^H A_i V
-        self.Xwv = self._extend(getattr(self, "Xwv", None), self.W.conj(), self.AV, d0, r0)
-        self.Br = np.stack([Vh @ B for B, _ in self.loads])      # V^H B_k
-        self.Bw = np.stack([Wt @ B for B, _ in self.loads])      # Wᵀ B_k
-        self.Cr = np.stack([np.asarray(C @ self.V) for C, _ in self.out_terms])   # C_k V
-        self.Cw = np.stack([np.asarray(C @ self.W.conj()).T
-                            for C, _ in self.out_terms])          # W^H C_kᵀ
+        V, W = self.V, self.W
+        k, kw = newV.shape[1], newW.shape[1]
+        n_op = len(self.ops)
+        Ar = np.zeros((n_op, r0 + k, r0 + k), complex)
+        Aw = np.zeros((n_op, d0 + kw, d0 + kw), complex)
+        Xwv = np.zeros((n_op, d0 + kw, r0 + k), complex)
+        if r0:
+            Ar[:, :r0, :r0] = self.Ar
+            Xwv[:, :d0, :r0] = self.Xwv
+        if d0:
+            Aw[:, :d0, :d0] = self.Aw
+        for t, (A, _) in enumerate(self.ops):
+            AVn = _sparse_times(A, newV)
+            col = _herm_times(V, AVn)                 # V^H A newV, (r, k)
+            Ar[t, :, r0:] = col
+            Ar[t, r0:, :r0] = col[:r0].conj().T      # newV^H A V_old (A Hermitian)
+            Xwv[t, :, r0:] = W.T @ AVn                # Wᵀ A newV
+            del AVn
+            AWn = _sparse_times(A, newW)
+            colw = _herm_times(W, AWn)
+            Aw[t, :, d0:] = colw
+            Aw[t, d0:, :d0] = colw[:d0].conj().T
+            if r0:
+                Xwv[t, d0:, :r0] = AWn.T @ V[:, :r0]  # newWᵀ A V_old = (A newW)ᵀ V_old
+        self.Ar, self.Aw, self.Xwv = Ar, Aw, Xwv
+        self.Br = _append_rows(getattr(self, "Br", None),
+                               np.stack([_herm_times(newV, B) for B, _ in self.loads]))  # V^H B_k
+        self.Bw = _append_rows(getattr(self, "Bw", None),
+                               np.stack([newW.T @ B for B, _ in self.loads]))           # Wᵀ B_k
+        self.Cr = _append_cols(getattr(self, "Cr", None),
+                               np.stack([np.asarray(C @ newV) for C, _ in self.out_terms]))  # C_k V
+        self.Cw = _append_rows(getattr(self, "Cw", None),
+                               np.stack([np.asarray(C @ newW.conj()).T
+                                         for C, _ in self.out_terms]))   # W^H C_kᵀ
         self._qr = None
 
     def free(self):
@@ -494,7 +523,7 @@ class ReducedBasisSweep:
         T = transmissibility_of(Y, self.groups, e)
         dT = transmissibility_error(E, self.groups, e)
         f = np.atleast_1d(np.asarray(f_Hz, float))
-        on_trial = f.shape == self.trial_Hz.shape and np.array_equal(f, self.trial_Hz)
+        on_trial = self._on_grid(f)
         peak = T.max(axis=0) if on_trial else transmissibility_of(
             self.solve(self.trial_Hz), self.groups, e).max(axis=0)
         return T, dT, peak
@@ -508,7 +537,8 @@ class ReducedBasisSweep:
         """‖Z(ω) V y − b(ω)‖ / ‖b(ω)‖ per input column (n_freq, m), from a QR factorisation of
         the term images [A_i V, B_k] (computed once per basis)."""
         if self._qr is None:
-            imgs = self.AV + [B.astype(self.V.dtype) for B, _ in self.loads]
+            imgs = [_sparse_times(A, self.V) for A, _ in self.ops] + [
+                B.astype(self.V.dtype) for B, _ in self.loads]
             _, R = np.linalg.qr(np.hstack(imgs))
             self._qr = R
         w = 2 * np.pi * np.atleast_1d(np.asarray(f_Hz, float))
@@ -526,25 +556,57 @@ class ReducedBasisSweep:
 
     # ---- greedy --------------------------------------------------------------------------------
 
-    def start(self) -> None:
-        """The initial expansion points: ``n_initial`` log-spaced inside the band (one in the
+    def initial_points(self) -> np.ndarray:
+        """``initial_Hz`` if given, else ``n_initial`` log-spaced inside the band (one in the
         log-middle if 0)."""
-        t0 = time.perf_counter()
+        if self.initial_Hz is not None:
+            return np.asarray(self.initial_Hz, float)
         k = max(self.n_initial, 1)
-        for f in np.geomspace(self.f_min_Hz, self.f_max_Hz, k + 2)[1:-1]:
+        return np.geomspace(self.f_min_Hz, self.f_max_Hz, k + 2)[1:-1]
+
+    def start(self) -> None:
+        """The initial expansion points (:meth:`initial_points`)."""
+        t0 = time.perf_counter()
+        for f in self.initial_points():
             self.add_expansion_point(float(f))
             self.trace.append(GreedyStep(float(f), np.inf, self.V.shape[1], self.W.shape[1],
                                          np.nan, time.perf_counter() - t0))
+
+    def greedy_grid(self) -> np.ndarray:
+        """The frequencies a greedy step evaluates the indicator on: the trial grid, or, with
+        ``n_greedy_trial`` and until the indicator is below ``tol`` there, about that many of
+        its points (every k-th, both ends kept). Why: a step's cost is the dense reduced
+        solves on this grid, cubic in the basis size; the full grid still decides convergence
+        (``greedy_step``)."""
+        n = self.trial_Hz.size
+        if self._full_grid or self.n_greedy_trial >= n:
+            return self.trial_Hz
+        step = int(np.ceil(n / self.n_greedy_trial))
+        return self.trial_Hz[np.unique(np.r_[np.arange(0, n, step), n - 1])]
+
+    def _on_grid(self, f: np.ndarray) -> bool:
+        """Whether f is the trial grid or the greedy's working grid (whose peaks may then be
+        taken from f itself: on the working grid they are at most the trial grid's, so the
+        relative indicator there is, if anything, too large)."""
+        return any(f.shape == g.shape and np.array_equal(f, g)
+                   for g in (self.trial_Hz, self.greedy_grid()))
 
     def greedy_step(self) -> float | None:
         """One greedy step: the indicator on the trial grid; if its maximum exceeds ``tol``,
         that trial frequency becomes an expansion point. Returns it, or None when converged
         (or when the maximum sits on an existing expansion point or at ``max_points``)."""
         t0 = time.perf_counter()
-        ind = self.estimate(self.trial_Hz)
+        grid = self.greedy_grid()
+        ind = self.estimate(grid)
+        if ind.max() <= self.tol and not self._full_grid:
+            # converged on the working grid: the full trial grid decides (and the greedy goes
+            # on there if it is not converged)
+            self._full_grid = True
+            grid = self.trial_Hz
+            ind = self.estimate(grid)
         self.trace[-1].max_estimate_after = float(ind.max())
         k = int(np.argmax(ind))
-        f_next = float(self.trial_Hz[k])
+        f_next = float(grid[k])
         if (ind[k] <= self.tol or len(self.expansion_Hz) >= self.max_points
                 or np.any(np.isclose(self.expansion_Hz, f_next, rtol=1e-9))):
             return None
@@ -554,11 +616,11 @@ class ReducedBasisSweep:
             loc = [j for j in np.argsort(ind)[::-1]
                    if j != k and ind[j] > self.tol
                    and ind[j] >= ind[max(j - 1, 0)] and ind[j] >= ind[min(j + 1, ind.size - 1)]
-                   and not np.any(np.isclose(self.expansion_Hz, self.trial_Hz[j], rtol=1e-9))]
+                   and not np.any(np.isclose(self.expansion_Hz, grid[j], rtol=1e-9))]
             room = self.max_points - len(self.expansion_Hz) - 1
             picks += loc[:max(0, min(self.points_per_step - 1, room))]
         for j in picks:
-            f = float(self.trial_Hz[j])
+            f = float(grid[j])
             self.add_expansion_point(f)
             self.trace.append(GreedyStep(f, float(ind[j]), self.V.shape[1], self.W.shape[1],
                                          np.nan, time.perf_counter() - t0))
@@ -577,6 +639,9 @@ class ReducedBasisSweep:
                 pass
         finally:
             self.free()
+        if not self._full_grid:   # stopped (max_points) before the full grid was checked
+            self._full_grid = True
+            self.trace[-1].max_estimate_after = float(self.estimate(self.trial_Hz).max())
         self.max_trial_estimate = float(self.trace[-1].max_estimate_after)
         self.converged = self.max_trial_estimate <= self.tol
         return self

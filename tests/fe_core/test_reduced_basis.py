@@ -162,6 +162,52 @@ def test_greedy_adds_the_trial_frequency_of_the_largest_estimate():
         assert rb.estimate([f_new])[0] < 1e-6 * ind[k]
 
 
+def test_reduced_terms_equal_the_projections_of_the_whole_basis():
+    """The per-point extension of the reduced terms (only the new vectors' images, using
+    A = Aᵀ real) equals V^H A_i V, Wᵀ A_i V, V^H B_k, Wᵀ B_k, C_k V and W^H C_kᵀ formed from
+    the final bases in one go (reference computed here, independently)."""
+    model = shear_layer_model(n_el=60)
+    rb = ReducedBasisSweep(model, 10.0, 2000.0, tol=1e-9, n_moments=3, backend="superlu")
+    for f in (30.0, 400.0, 1500.0):
+        rb.add_expansion_point(f)
+    V, W = rb.V, rb.W
+    assert V.shape[1] > 3 and W.shape[1] > 1
+    for t, (A, _) in enumerate(rb.ops):
+        A = A.toarray()
+        scale = np.abs(A).max()
+        np.testing.assert_allclose(rb.Ar[t], V.conj().T @ A @ V, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(rb.Aw[t], W.conj().T @ A @ W, rtol=0, atol=1e-12 * scale)
+        np.testing.assert_allclose(rb.Xwv[t], W.T @ A @ V, rtol=0, atol=1e-12 * scale)
+    for k, (B, _) in enumerate(rb.loads):
+        np.testing.assert_allclose(rb.Br[k], V.conj().T @ B, rtol=0, atol=1e-12 * np.abs(B).max())
+        np.testing.assert_allclose(rb.Bw[k], W.T @ B, rtol=0, atol=1e-12 * np.abs(B).max())
+    for k, (C, _) in enumerate(rb.out_terms):
+        C = C.toarray()
+        np.testing.assert_allclose(rb.Cr[k], C @ V, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(rb.Cw[k], W.conj().T @ C.T, rtol=0, atol=1e-12)
+
+
+def test_a_coarser_greedy_grid_still_certifies_the_full_trial_grid():
+    """With ``n_greedy_trial`` the steps evaluate every k-th trial point, but convergence is
+    decided on the full grid: the final estimate there is below tol (evaluated here again),
+    and the basis agrees with direct solves off the trial grid within the tolerance's order
+    (factor 3 for frequencies between trial points)."""
+    model = shear_layer_model(n_el=120)
+    tol = 1e-6
+    rb = ReducedBasisSweep(model, 10.0, 2000.0, tol=tol, n_trial=200, n_initial=1,
+                           n_moments=1, n_greedy_trial=20, backend="superlu")
+    assert rb.greedy_grid().size <= 21
+    rb.reduce()
+    assert rb.converged and rb._full_grid
+    assert rb.estimate(rb.trial_Hz).max() <= tol
+    assert rb.max_trial_estimate == pytest.approx(rb.estimate(rb.trial_Hz).max())
+    f = np.geomspace(10.0, 2000.0, 37)[1:-1] * 1.007
+    direct = solve_harmonic(model, f, progress=False, backend="superlu")
+    T = transmissibility_of(rb.solve(f), rb.groups, rb.excitation)
+    T_d = transmissibility_of(direct.Y, rb.groups, rb.excitation)
+    assert (np.abs(T - T_d) / T_d.max(axis=0)).max() <= 3 * tol
+
+
 # ----------------------------------------------------------------------------------------------
 # The coarse finger (preloaded from the shipped 30 N state)
 
