@@ -314,6 +314,8 @@ class ReducedBasisSweep:
     points_per_step: int = 1
     initial_Hz: tuple | None = None
     n_greedy_trial: int | None = None
+    moment_store: dict | None = None
+    share_Hz: tuple = ()
     # filled by reduce()
     trace: list = field(default_factory=list, init=False)
     expansion_Hz: list = field(default_factory=list, init=False)
@@ -400,7 +402,28 @@ class ReducedBasisSweep:
         return np.hstack([X.real, X.imag]) if self.real_basis else X
 
     def add_expansion_point(self, f_Hz: float) -> None:
-        """One factorisation at f_Hz: primal and dual moments into V and W."""
+        """One factorisation at f_Hz: primal and dual moments into V and W (the moments
+        taken from ``moment_store`` if it holds f_Hz, and put there if f_Hz is in
+        ``share_Hz``: another reductor of the same model, e.g. the neighbouring band of
+        ``fe_core.reduced_basis_split.BandedSplitReducedBasis``, then needs no factorisation
+        there)."""
+        key = float(f_Hz)
+        store = self.moment_store
+        if store is not None and key in store:
+            shared = any(np.isclose(key, self.share_Hz, rtol=1e-12))
+            U, Psi = store[key] if shared else store.pop(key)
+        else:
+            U, Psi = self._expansion_moments(key)
+            if store is not None and any(np.isclose(key, self.share_Hz, rtol=1e-12)):
+                store[key] = (U, Psi)
+        newV = orthonormal_extension(self.V, self._split(np.hstack(U)), self.rank_rtol)
+        Psi = np.hstack(Psi)
+        newW = orthonormal_extension(self.W, np.hstack([Psi.real, Psi.imag])
+                                     if self.real_dual_basis else Psi, self.rank_rtol)
+        self.expansion_Hz.append(float(f_Hz))
+        self._extend_projections(newV, newW)
+
+    def _expansion_moments(self, f_Hz: float):
         w = 2 * np.pi * float(f_Hz)
         self._factor(w)
         m = self.model.n_inputs
@@ -414,12 +437,7 @@ class ReducedBasisSweep:
         CpT = CpT[:, np.abs(CpT).sum(axis=0) > 0]
         Psi = self._moments(w, [CpT] + [np.zeros_like(CpT)] * (self.dual_moments - 1),
                             self.dual_moments)
-        newV = orthonormal_extension(self.V, self._split(np.hstack(U)), self.rank_rtol)
-        Psi = np.hstack(Psi)
-        newW = orthonormal_extension(self.W, np.hstack([Psi.real, Psi.imag])
-                                     if self.real_dual_basis else Psi, self.rank_rtol)
-        self.expansion_Hz.append(float(f_Hz))
-        self._extend_projections(newV, newW)
+        return U, Psi
 
     def _extend_projections(self, newV: np.ndarray, newW: np.ndarray) -> None:
         """Append the basis vectors newV (to V) and newW (to W) and extend every reduced
@@ -629,16 +647,22 @@ class ReducedBasisSweep:
                          f"{self.V.shape[1]}/{self.W.shape[1]}, {time.perf_counter() - t0:.1f} s")
         return f_next
 
-    def reduce(self) -> "ReducedBasisSweep":
+    def reduce(self, keep_factor: bool = False) -> "ReducedBasisSweep":
         """Greedy (``start``, then ``greedy_step`` until converged). Returns self; ``trace``
-        records every step (``GreedyStep.wall_s``: that step's time)."""
+        records every step (``GreedyStep.wall_s``: that step's time). ``keep_factor``: keep
+        the last factorisation (``_fact``) for another reductor of the same model, whose first
+        factorisation then reuses its symbolic analysis (PARDISO); the caller frees it."""
+        ok = False
         try:
             if not self.expansion_Hz:
                 self.start()
             while self.greedy_step() is not None:
                 pass
+            ok = True
         finally:
-            self.free()
+            if not (keep_factor and ok):
+                self.free()
+            self._derivative_cache = {}
         if not self._full_grid:   # stopped (max_points) before the full grid was checked
             self._full_grid = True
             self.trace[-1].max_estimate_after = float(self.estimate(self.trial_Hz).max())

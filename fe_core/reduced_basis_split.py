@@ -28,6 +28,7 @@ What differs from the sweep's ``ReducedBasisSweep`` (whose machinery this reuses
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import scipy.sparse as sp
@@ -51,6 +52,7 @@ class SplitReducedBasis(ReducedBasisSweep):
     force_floor_Hz: float = 10.0
     n_trial: int = 200
     n_trial_low: int = 16
+    peak_floor: np.ndarray | None = None   # (p, m): the peaks are at least these (BandedSplitReducedBasis)
 
     @classmethod
     def of(cls, split, f_min_Hz: float, f_max_Hz: float, **kw) -> "SplitReducedBasis":
@@ -117,10 +119,12 @@ class SplitReducedBasis(ReducedBasisSweep):
 
     def _peaks(self, Y, f_Hz) -> np.ndarray:
         from .rom import curve_peaks
-        return curve_peaks(Y * self.output_scale(f_Hz)[:, :, None], self.input_groups)
+        pk = curve_peaks(Y * self.output_scale(f_Hz)[:, :, None], self.input_groups)
+        return pk if self.peak_floor is None else np.maximum(pk, self.peak_floor)
 
     def trial_peaks(self) -> np.ndarray:
-        """(p, m) peaks of the scaled reduced response over the trial grid (current basis)."""
+        """(p, m) peaks of the scaled reduced response over the trial grid (current basis),
+        at least ``peak_floor``."""
         if self._trial_peaks is None or self._trial_peaks[0] != self.V.shape[1]:
             self._trial_peaks = (self.V.shape[1], self._peaks(self.solve(self.trial_Hz),
                                                               self.trial_Hz))
@@ -133,6 +137,8 @@ class SplitReducedBasis(ReducedBasisSweep):
         if f.shape == self.trial_Hz.shape and np.array_equal(f, self.trial_Hz):
             self.last_trial = (f, Y, E)
             self._trial_peaks = (self.V.shape[1], self._peaks(Y, f))
+        elif self._on_grid(f):   # the greedy's working grid: its own peaks (no extra solves)
+            return np.abs(E) * self.output_scale(f)[:, :, None] / self._peaks(Y, f)
         return np.abs(E) * self.output_scale(f)[:, :, None] / self.trial_peaks()
 
     def estimate(self, f_Hz) -> np.ndarray:
@@ -140,5 +146,182 @@ class SplitReducedBasis(ReducedBasisSweep):
         |ΔG| / peak (the ROM's measure)."""
         return self.relative_estimate(f_Hz).max(axis=(1, 2))
 
+    @property
+    def basis_sizes(self) -> list:     # as BandedSplitReducedBasis (one band)
+        return [int(self.V.shape[1])]
+
+    @property
+    def dual_basis_sizes(self) -> list:
+        return [int(self.W.shape[1])]
+
     def transmissibility_estimate(self, f_Hz):   # the sweep's measure does not apply here
         raise NotImplementedError("use relative_estimate / estimate (the ROM's measure)")
+
+
+class BandedSplitReducedBasis:
+    """One ``SplitReducedBasis`` per frequency band (``edges_Hz``, ascending, the first and
+    last the range), each certified on its own trial grid in the ROM's measure against the
+    peaks of all bands built before it (``peak_floor``; the band with the resonances,
+    ``first_band``, is built first, so the others are measured against peaks at least the
+    whole range's, as a single basis would be, or smaller: then stricter).
+
+    Why: a single basis over 0.05–5000 Hz reached 790 columns (6 inputs × 8 moments × 17
+    points), and everything a greedy step costs grows with the basis: the dense reduced
+    solves on the trial grid with its cube, the projections of every new vector with its size
+    (n × r × k per affine term). A point in one band adds its columns only to that band's
+    basis, whose size stays a fraction of the whole.
+
+    ``solve(f)`` takes each frequency from the basis of its band (a shared edge: the lower
+    band); ``last_trial`` concatenates the bands' final trial grids (response and estimate)."""
+
+    def __init__(self, split, edges_Hz, tol: float, first_band: int | None = None,
+                 n_trial: Sequence[int] | None = None, initial_Hz: Sequence | None = None,
+                 **kw):
+        self.edges = np.asarray(edges_Hz, float)
+        if self.edges.ndim != 1 or self.edges.size < 2 or np.any(np.diff(self.edges) <= 0):
+            raise ValueError("edges_Hz: ascending, at least two")
+        self.split, self.tol, self.kw = split, float(tol), kw
+        nb = self.edges.size - 1
+        self.first_band = (nb // 2) if first_band is None else int(first_band)
+        self.n_trial = list(n_trial) if n_trial is not None else [None] * nb
+        self.initial_Hz = list(initial_Hz) if initial_Hz is not None else [None] * nb
+        self.bands: list = [None] * nb
+        self.last_trial = None
+        self.prefetch_factorisations = self.prefetch_back_substitutions = 0
+
+    def band_of(self, f_Hz) -> np.ndarray:
+        """Band index of each frequency (a shared edge: the lower band)."""
+        f = np.atleast_1d(np.asarray(f_Hz, float))
+        return np.clip(np.searchsorted(self.edges, f, side="left") - 1, 0, self.edges.size - 2)
+
+    def prefetch_initial(self, workers: int, store: dict) -> None:
+        """The moments at every band's initial points, factorised in ``workers`` spawned
+        processes (each keeping its PARDISO analysis), into ``store``. Why: those points are
+        most of the factorisations, and the direct sampling it replaces batches its solves
+        over the same workers."""
+        pts = sorted({float(f) for fs in self.initial_Hz if fs is not None for f in fs})
+        workers = int(min(workers, len(pts)))
+        if workers < 2:
+            return
+        from .pool import worker_pool
+        proto = SplitReducedBasis.of(self.split, float(self.edges[0]), float(self.edges[-1]),
+                                     tol=self.tol, **{k: v for k, v in self.kw.items()
+                                                      if k in ("backend", "n_moments",
+                                                               "dual_moments")})
+        # each worker gets every workers-th point (the cost per point is about the same)
+        blocks = [pts[k::workers] for k in range(workers)]
+        with worker_pool(workers, _moments_worker_init, (proto,)) as ex:
+            futs = [ex.submit(_moments_worker_solve, b) for b in blocks]
+            for fu in futs:
+                res, n_fact, n_back = fu.result()
+                store.update(res)
+                self.prefetch_factorisations += n_fact
+                self.prefetch_back_substitutions += n_back
+
+    def reduce(self, workers: int = 1) -> "BandedSplitReducedBasis":
+        nb = len(self.bands)
+        order = [self.first_band] + [b for b in range(nb) if b != self.first_band]
+        floor, fact, store = None, None, {}
+        self.prefetch_factorisations = self.prefetch_back_substitutions = 0
+        try:
+            self.prefetch_initial(workers, store)
+            for b in order:
+                kw = dict(self.kw)
+                if self.n_trial[b] is not None:
+                    kw["n_trial"] = int(self.n_trial[b])
+                if self.initial_Hz[b] is not None:
+                    kw["initial_Hz"] = tuple(self.initial_Hz[b])
+                # the inner edges' moments serve both neighbours (one factorisation); the
+                # factorisation object passes on (PARDISO keeps its symbolic analysis)
+                rb = SplitReducedBasis.of(self.split, float(self.edges[b]),
+                                          float(self.edges[b + 1]), tol=self.tol,
+                                          peak_floor=floor, moment_store=store,
+                                          share_Hz=tuple(self.edges[1:-1]), **kw)
+                rb._fact = fact
+                self.bands[b] = rb.reduce(keep_factor=True)
+                fact, rb._fact = rb._fact, None
+                floor = rb.trial_peaks()
+        finally:
+            if fact is not None and hasattr(fact, "free"):
+                fact.free()
+            store.clear()
+        self.peaks = floor                        # the peaks over every band's trial grid
+        f = np.concatenate([rb.last_trial[0] for rb in self.bands])
+        Y = np.concatenate([rb.last_trial[1] for rb in self.bands])
+        E = np.concatenate([rb.last_trial[2] for rb in self.bands])
+        self.last_trial = (f, Y, E)
+        rel = np.abs(E) * self.bands[0].output_scale(f)[:, :, None] / self.peaks
+        self.max_trial_estimate = float(rel.max())
+        self.converged = self.max_trial_estimate <= self.tol
+        return self
+
+    def _by_band(self, f_Hz, fn):
+        f = np.atleast_1d(np.asarray(f_Hz, float))
+        b = self.band_of(f)
+        out = None
+        for k in np.unique(b):
+            idx = np.flatnonzero(b == k)
+            part = fn(self.bands[k], f[idx])
+            if out is None:
+                out = np.zeros((f.size,) + part.shape[1:], part.dtype)
+            out[idx] = part
+        return out
+
+    def solve(self, f_Hz) -> np.ndarray:
+        return self._by_band(f_Hz, lambda rb, f: rb.solve(f))
+
+    def output_error_estimate(self, f_Hz) -> np.ndarray:
+        return self._by_band(f_Hz, lambda rb, f: rb.output_error_estimate(f))
+
+    def output_scale(self, f_Hz) -> np.ndarray:
+        return self.bands[0].output_scale(f_Hz)
+
+    def trial_peaks(self) -> np.ndarray:
+        return self.peaks
+
+    def free(self) -> None:   # reduce() already freed the factorisation
+        for rb in self.bands:
+            if rb is not None:
+                rb.free()
+
+    @property
+    def n_factorisations(self) -> int:
+        return self.prefetch_factorisations + sum(rb.n_factorisations for rb in self.bands)
+
+    @property
+    def n_back_substitutions(self) -> int:
+        return (self.prefetch_back_substitutions
+                + sum(rb.n_back_substitutions for rb in self.bands))
+
+    @property
+    def expansion_Hz(self) -> list:
+        return sorted(f for rb in self.bands for f in rb.expansion_Hz)
+
+    @property
+    def basis_sizes(self) -> list:
+        return [int(rb.V.shape[1]) for rb in self.bands]
+
+    @property
+    def dual_basis_sizes(self) -> list:
+        return [int(rb.W.shape[1]) for rb in self.bands]
+
+
+_MOMENTS_WORKER: dict = {}
+
+
+def _moments_worker_init(rb: SplitReducedBasis) -> None:
+    from .harmonic import pin_worker_threads
+    pin_worker_threads()
+    _MOMENTS_WORKER["rb"] = rb
+
+
+def _moments_worker_solve(freqs):
+    """{f: (U, Psi)} at each of freqs (one factorisation each, the analysis kept), and the
+    factorisations and back-substitutions it took."""
+    rb = _MOMENTS_WORKER["rb"]
+    f0, b0 = rb.n_factorisations, rb.n_back_substitutions
+    try:
+        out = {float(f): rb._expansion_moments(float(f)) for f in freqs}
+    finally:
+        rb.free()
+    return out, rb.n_factorisations - f0, rb.n_back_substitutions - b0

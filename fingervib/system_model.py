@@ -90,9 +90,10 @@ INPUT_GROUPS = ((0, 1, 2), (3, 4, 5))
 FEEDTHROUGH_LAG_HZ = 1.0e6
 BANDS = (("below_10Hz", 0.0, 10.0, None), ("10_1000Hz", 10.0, 1000.0, 1.0),
          ("1_5kHz", 1000.0, 5000.0, 3.0))
-ROM_CODE_VERSION = "system-rom-6"  # 2: 24 validation solves; 3: orders 54-90, 20 VF iterations;
+ROM_CODE_VERSION = "system-rom-7"  # 2: 24 validation solves; 3: orders 54-90, 20 VF iterations;
 # 4: errors and fit weights per output and vector input (INPUT_GROUPS); 5: 80 initial solves;
-# 6: samples from the reduced basis or direct solves (config [solver] rom_sampling)
+# 6: samples from the reduced basis or direct solves (config [solver] rom_sampling);
+# 7: the reduced basis per band (ROM_RB_BANDS)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -142,14 +143,32 @@ def finger_sampler(split, backend: str = "auto",
     return sample
 
 
+#: the ROM sampling's reduced basis, one per band (``BandedSplitReducedBasis``): band edges,
+#: trial points and initial expansion points per band (the inner edges in both neighbours,
+#: factorised once; the initial points over the solver workers), the 10–300 Hz band (the
+#: resonances) built first. Why bands: one basis over 0.05–5000 Hz grew to 789 columns (17
+#: points × 6 inputs × 8 moments) and its dense reduced solves and projections, not the
+#: factorisations, were the cost (coarse 30 N: 284 of 323 s, loaded). Per band (these
+#: settings, coarse 30 N, load 7–10, serial): 18 factorisations, bases of 141 / 238 / 288 /
+#: 240 columns, the ROM within 0.43 / 0.16 % of peak (10–1000 Hz / 1–5 kHz) of 12 fresh direct
+#: solves, as the direct-sampled ROM (0.42 / 0.16 %); bench/bench_rom_sampling.py.
+ROM_RB_BANDS = {"edges_hz": (0.05, 10.0, 300.0, 1500.0, 5000.0), "first_band": 1,
+                "n_trial": (16, 70, 50, 60),
+                "initial_hz": ((0.1, 0.7, 10.0), (25.0, 80.0, 200.0, 300.0),
+                               (300.0, 500.0, 1000.0, 1500.0), (1500.0, 2000.0, 3500.0, 5000.0)),
+                "points_per_step": 2}
+
+
 def reduced_basis_sampler(split, tol: float, backend: str = "auto",
                           weight_hz: Sequence[float] = FORCE_WEIGHT_HZ, workers: int = 1,
                           f_min_hz: float = 0.05, f_max_hz: float = 5000.0,
-                          verbose: bool = False, **rb_kw) -> Callable[[float], np.ndarray]:
-    """:func:`finger_sampler`'s interface answered from a greedy reduced basis of the split
-    finger (``fe_core.reduced_basis_split.SplitReducedBasis``, built here on
-    [f_min_hz, f_max_hz], certified to ``tol`` in the ROM's own error measure on its trial
-    grid): every positive frequency is a small dense solve. f = 0 is the direct static solve
+                          verbose: bool = False, bands: dict | None = ROM_RB_BANDS,
+                          **rb_kw) -> Callable[[float], np.ndarray]:
+    """:func:`finger_sampler`'s interface answered from greedy reduced bases of the split
+    finger (``fe_core.reduced_basis_split.BandedSplitReducedBasis`` with ``bands``, default
+    :data:`ROM_RB_BANDS`; ``bands=None``: one ``SplitReducedBasis`` on [f_min_hz, f_max_hz]),
+    certified to ``tol`` in the ROM's own error measure on the trial grids: every positive
+    frequency is a small dense solve. f = 0 is the direct static solve
     (the ROM's exact DC constraint: rigid-body entries 1 to 1e-16, module docstring of
     ``fe_core.split``).
 
@@ -157,15 +176,24 @@ def reduced_basis_sampler(split, tol: float, backend: str = "auto",
     replace the reduced samples there (``sampler.direct``); ``sampler.rb`` the reductor
     (``last_trial``: its response and error estimate on the trial grid); ``sampler.facts()``
     the counts for the ROM's meta."""
-    from fe_core.reduced_basis_split import SplitReducedBasis
+    from fe_core.reduced_basis_split import BandedSplitReducedBasis, SplitReducedBasis
     coeffs = force_weight_coeffs(weight_hz)
     t0 = time.perf_counter()
-    opts = dict(n_initial=8, points_per_step=3)
-    opts.update(rb_kw)
-    rb = SplitReducedBasis.of(split, f_min_hz, f_max_hz, tol=tol, backend=backend,
-                              progress=verbose, **opts).reduce()
+    if bands is None:   # one basis over [f_min_hz, f_max_hz]
+        opts = dict(n_initial=8, points_per_step=3)
+        opts.update(rb_kw)
+        rb = SplitReducedBasis.of(split, f_min_hz, f_max_hz, tol=tol, backend=backend,
+                                  progress=verbose, **opts).reduce()
+    else:
+        b = dict(bands)
+        b.update(rb_kw)
+        edges = b.pop("edges_hz")
+        if not (edges[0] <= f_min_hz and edges[-1] >= f_max_hz):
+            raise ValueError(f"ROM sampling bands {edges} do not cover {f_min_hz}–{f_max_hz} Hz")
+        rb = BandedSplitReducedBasis(split, edges, tol, backend=backend, progress=verbose,
+                                     initial_Hz=b.pop("initial_hz", None), **b).reduce(workers)
     build_s = time.perf_counter() - t0
-    log.info(f"ROM sampling: reduced basis of {rb.V.shape[1]} columns from "
+    log.info(f"ROM sampling: reduced basis of {rb.basis_sizes} columns from "
              f"{rb.n_factorisations} factorisations, estimate {rb.max_trial_estimate:.2e} "
              f"[{build_s:.1f} s]")
     cache: dict[float, np.ndarray] = {}
@@ -200,7 +228,9 @@ def reduced_basis_sampler(split, tol: float, backend: str = "auto",
                 "n_direct_solves": len(direct), "n_reduced_samples": len(set(cache) - set(direct)),
                 "factorisations": int(rb.n_factorisations),
                 "back_substitutions": int(rb.n_back_substitutions),
-                "basis_size": int(rb.V.shape[1]), "estimator_basis_size": int(rb.W.shape[1]),
+                "basis_size": int(sum(rb.basis_sizes)),
+                "estimator_basis_size": int(sum(rb.dual_basis_sizes)),
+                "band_basis_sizes": list(rb.basis_sizes),
                 "expansion_hz": [round(float(f), 4) for f in rb.expansion_Hz],
                 "converged": bool(rb.converged),
                 "max_estimated_error_pct_of_peak": round(100 * float(rb.max_trial_estimate), 5),

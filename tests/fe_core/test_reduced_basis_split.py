@@ -51,3 +51,33 @@ def test_reduced_split_equals_direct_within_its_tolerance(split):
     sig = true > 1e-2 * true.max()
     ratio = est[sig] / true[sig]
     assert sig.sum() >= 6 and ratio.min() > 1 / 3 and ratio.max() < 3, (ratio.min(), ratio.max())
+
+
+@pytest.mark.slow
+def test_banded_bases_equal_direct_within_their_tolerance(split):
+    """The ROM sampling's per-band bases (``fingervib.system_model.ROM_RB_BANDS``): direct
+    split solves at frequencies in every band, off the expansion points and the trial grids,
+    agree within the tolerance (factor 2 between trial points) in the ROM's measure against
+    the peaks over all bands; a shared band edge is factorised once, the initial points in
+    two worker processes."""
+    from fe_core.reduced_basis_split import BandedSplitReducedBasis
+    from fingervib.system_model import ROM_RB_BANDS
+    tol = 1e-3
+    b = dict(ROM_RB_BANDS)
+    edges = b.pop("edges_hz")
+    # the initial points' moments from two worker processes (as the ROM stage does)
+    rb = BandedSplitReducedBasis(split, edges, tol, initial_Hz=b.pop("initial_hz"),
+                                 **b).reduce(workers=2)
+    assert rb.prefetch_factorisations == len({f for fs in rb.initial_Hz for f in fs})
+    assert rb.converged and rb.max_trial_estimate <= tol
+    assert rb.n_factorisations == len(set(rb.expansion_Hz))   # the edges once
+    assert len(rb.expansion_Hz) > len(set(rb.expansion_Hz))     # ... though both bands use them
+    f = np.array([0.33, 7.7, 23.3, 151.0, 612.0, 1777.0, 3900.0])
+    assert np.min(np.abs(np.log(f[:, None] / np.asarray(rb.expansion_Hz)[None]))) > 0.01
+    assert set(rb.band_of(f)) == set(range(len(edges) - 1))
+    direct = split.responses(f)
+    Y = rb.solve(f)
+    scale = rb.output_scale(f)[:, :, None] / rb.trial_peaks()
+    true = np.abs(direct - Y) * scale
+    assert true.max() <= 2 * tol, true.max(axis=(1, 2))
+    assert true[:, 9:].max() <= 2 * tol    # the force rows
