@@ -73,8 +73,11 @@ def _preload_stage(config, mesh, preset, grip_N, cache, also, path):
     raise_if_unreachable(path, grip_N)
     setup = None
     if config.grip.shipped_states:       # shipped states of the missing levels first
-        paths = {g: preload_path(config, mesh, preset, g, cache)
-                 for g in sorted({float(grip_N)} | {float(x) for x in also})}
+        # the requested level alone if it ships (each served state costs an equilibrium
+        # check; the other levels matter only to a ramp, which then is not needed)
+        want = ({float(grip_N)} if shipped_preload_path(preset, path).exists()
+                else {float(grip_N)} | {float(x) for x in also})
+        paths = {g: preload_path(config, mesh, preset, g, cache) for g in sorted(want)}
         shipped = {g: p for g, p in paths.items()
                    if not p.exists() and shipped_preload_path(preset, p).exists()}
         if shipped:

@@ -1,6 +1,7 @@
 """End to end through the CLI on the coarse preset: files, contracts, cache."""
 import json
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -181,6 +182,23 @@ def test_shipped_state_is_served_after_its_equilibrium_check(shipped_15N):
     source = st_preload.preload_source(cfg, mesh, "coarse", 15.0, cache)
     assert source["source"] == "shipped" and source["file"] == src.name
     assert source["residual_N"] <= source["tolerance_N"]
+
+
+def test_a_shipped_level_is_served_alone(shipped_15N):
+    """When the requested level ships, the other levels of ``also`` (which only a ramp
+    would use) are not served: each costs an equilibrium check (``fingervib sweep --grip 30``
+    checked all three)."""
+    import shutil
+    from fingervib.stages import preload as st_preload
+    from fingervib.stages import shipped as st_shipped
+    cfg, mesh, cache, path, src, _ = shipped_15N
+    other = st_preload.preload_path(cfg, mesh, "coarse", 30.0, cache)
+    real = Path(st_shipped.__file__).resolve().parent.parent / "preload_states" / "coarse" / other.name
+    assert real.exists(), f"no shipped coarse 30 N state {real.name} for the default config"
+    shutil.copyfile(real, src.parent / real.name)            # 30 N ships too
+    assert st_shipped.shipped_preload_path("coarse", other).exists()
+    st_preload.preload_stage(cfg, mesh, "coarse", 15.0, cache, also=(15.0, 30.0))
+    assert path.exists() and not other.exists()
 
 
 def test_cached_state_is_rechecked_on_every_use(shipped_15N):
