@@ -99,13 +99,42 @@ def is_symmetric(A, rtol: float = 1e-12) -> bool:
 _MKL = None
 
 
+def _mkl_rt_near_prefix():
+    """mkl_rt in ``<sys.prefix>/lib`` or the user base's ``lib`` (where the ``mkl`` wheel
+    puts it), or None; ``PYPARDISO_MKL_RT`` first, as pypardiso honours it."""
+    import glob
+    import os
+    import site
+    import sys
+    env = os.environ.get("PYPARDISO_MKL_RT")
+    if env:
+        return ctypes.CDLL(env)
+    for base in (sys.prefix, site.USER_BASE):
+        for path in sorted(glob.glob(os.path.join(base, "lib", "*mkl_rt*")), key=len):
+            try:
+                return ctypes.CDLL(path)
+            except OSError:
+                pass
+    return None
+
+
 def _mkl_pardiso():
-    """The ``pardiso`` entry point of mkl_rt (located the way pypardiso does), or None."""
+    """The ``pardiso`` entry point of mkl_rt, or None without the ``fast`` extra (pypardiso).
+
+    The library is looked up in the environment's ``lib`` first and only then the way
+    pypardiso does: its ``PyPardisoSolver()`` globs ``<sys.prefix>/lib*/**`` recursively,
+    every site-package, which took 3.8 s CPU per process (``fingervib sweep --preset coarse``
+    profile; each solver worker process paid it again)."""
     global _MKL
     if _MKL is None:
+        import importlib.util
         try:
-            from pypardiso.pardiso_wrapper import PyPardisoSolver
-            lib = PyPardisoSolver().libmkl
+            if importlib.util.find_spec("pypardiso") is None:
+                raise ImportError("no pypardiso")
+            lib = _mkl_rt_near_prefix()
+            if lib is None:
+                from pypardiso.pardiso_wrapper import PyPardisoSolver
+                lib = PyPardisoSolver().libmkl
             fn = lib.pardiso
         except Exception:  # ImportError, OSError: no pypardiso or no mkl_rt
             _MKL = False

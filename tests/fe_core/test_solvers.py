@@ -89,3 +89,14 @@ def test_common_pattern_reconstructs_each_matrix():
     assert np.array_equal(S.on_pattern(a, P), da)
     with pytest.raises(ValueError):
         S.on_pattern(sp.eye(30) + a, sp.csr_matrix(a))  # diagonal not in a's pattern
+
+
+@pytest.mark.skipif(not S.pardiso_available(), reason="MKL PARDISO not installed")
+def test_mkl_found_near_the_prefix_is_pypardisos_library():
+    """The direct look-up in the environment's lib (instead of pypardiso's recursive glob)
+    loads the same mkl_rt file as pypardiso's own search."""
+    import os
+    from pypardiso.pardiso_wrapper import PyPardisoSolver
+    near = S._mkl_rt_near_prefix()
+    assert near is not None
+    assert os.path.realpath(near._name) == os.path.realpath(PyPardisoSolver().libmkl._name)
