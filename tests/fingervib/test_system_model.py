@@ -115,32 +115,21 @@ def test_rom_key_holds_the_sampling_method_and_tolerance():
 
 
 @pytest.fixture(scope="module")
-def fe_rb(fe, tmp_path_factory):
-    """The same linear coarse finger's ROM with ``[solver] rom_sampling = "reduced_basis"``."""
+def fe_direct(fe, tmp_path_factory):
+    """The same linear coarse finger's ROM with ``[solver] rom_sampling = "direct"``."""
     import dataclasses
     cfg, mesh, mono, _ = fe
-    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver,
-                                                              rom_sampling="reduced_basis"))
+    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, rom_sampling="direct"))
     cache = StageCache(tmp_path_factory.getbasetemp() / "fingervib-system-cache")
     factory = lambda: st_mesh.linear_model_stage(cfg, mesh, "coarse")  # noqa: E731
     rom = st_rom.rom_stage(cfg, "coarse", GRIP, cache, factory, recipe=mesh.content_hash())
     return cfg, mesh, mono, rom
 
 
-@pytest.mark.slow
-def test_rom_from_reduced_basis_samples_meets_targets_on_fresh_direct_solves(fe_rb):
-    """``rom_sampling = "reduced_basis"`` samples the split finger's reduced basis: a handful
-    of direct solves (DC and the validation rounds), and the ROM meets its targets against
-    direct solves at frequencies neither the fit, its hold-outs nor its validation used."""
+def _error_pct_on_fresh_direct_solves(cfg, mono, rom, f):
+    """The ROM's error (its measure, % of peak) per frequency against direct split solves."""
     from fe_core.rom import curve_peaks
     from fe_core.split import split_finger_model
-    cfg, _, mono, rom = fe_rb
-    smp = rom.meta["sampling"]
-    assert smp["method"] == "reduced_basis"
-    assert smp["n_direct_solves"] <= 1 + sm.N_VALIDATION["reduced_basis"] * rom.meta["validation_rounds"]
-    assert smp["n_reduced_samples"] >= 80 and smp["factorisations"] < 30
-    assert rom.meta["validation"]["reduced_basis_check"]["n_freqs"] >= 100
-    f = np.array([41.3, 133.0, 388.0, 871.0, 2222.0, 4321.0])
     used = np.concatenate([rom.sample_freqs_hz, rom.holdout_freqs_hz])
     assert np.min(np.abs(np.log(f[:, None] / used[used > 0][None]))) > 1e-3
     split = split_finger_model(mono, cfg.palm_arm.mass_kg)
@@ -151,7 +140,37 @@ def test_rom_from_reduced_basis_samples_meets_targets_on_fresh_direct_solves(fe_
     G = sm.fmu_transfer(rom, f)
     peaks = np.maximum(curve_peaks(sm.fmu_transfer(rom, np.geomspace(10, 5000, 600)),
                                    sm.INPUT_GROUPS), curve_peaks(G_ref, sm.INPUT_GROUPS))
-    err = (np.abs(G - G_ref) / peaks * 100).max(axis=(1, 2))
+    return (np.abs(G - G_ref) / peaks * 100).max(axis=(1, 2))
+
+
+@pytest.mark.slow
+def test_rom_from_direct_samples_meets_targets_on_fresh_direct_solves(fe_direct):
+    """``rom_sampling = "direct"`` (kept for checks): 108 direct solves, and the ROM meets its
+    targets (BANDS: 1 % / 3 % of peak) at frequencies the fit and its validation never used."""
+    cfg, _, mono, rom = fe_direct
+    assert rom.meta["sampling"]["method"] == "direct"
+    assert rom.meta["n_direct_solves"] == rom.n_solves >= 100
+    f = np.array([41.3, 133.0, 388.0, 871.0, 2222.0, 4321.0])
+    err = _error_pct_on_fresh_direct_solves(cfg, mono, rom, f)
+    lo = f <= 1000
+    assert err[lo].max() <= 1.0 and err[~lo].max() <= 3.0, err
+
+
+@pytest.mark.slow
+def test_rom_from_reduced_basis_samples_meets_targets_on_fresh_direct_solves(fe):
+    """The default ``rom_sampling = "reduced_basis"`` samples the split finger's per-band
+    reduced bases: a handful of direct solves (DC and the validation rounds), and the ROM
+    meets its targets against direct solves at frequencies neither the fit, its hold-outs nor
+    its validation used."""
+    cfg, _, mono, rom = fe
+    smp = rom.meta["sampling"]
+    assert smp["method"] == "reduced_basis"
+    assert smp["n_direct_solves"] <= 1 + sm.N_VALIDATION["reduced_basis"] * rom.meta["validation_rounds"]
+    assert smp["n_reduced_samples"] >= 80 and smp["factorisations"] < 30
+    assert len(smp["band_basis_sizes"]) == len(sm.ROM_RB_BANDS["edges_hz"]) - 1
+    assert rom.meta["validation"]["reduced_basis_check"]["n_freqs"] >= 100
+    f = np.array([41.3, 133.0, 388.0, 871.0, 2222.0, 4321.0])
+    err = _error_pct_on_fresh_direct_solves(cfg, mono, rom, f)
     lo = f <= 1000
     assert err[lo].max() <= 1.0 and err[~lo].max() <= 3.0, err   # the ROM's targets (BANDS)
 
