@@ -24,6 +24,10 @@ What differs from the sweep's ``ReducedBasisSweep`` (whose machinery this reuses
   floor's ω² instead: the ROM states no error there (its first band starts at 10 Hz), and per
   acceleration a spring force grows as 1/ω² towards DC, which would make the quasi-static
   band's peak the yardstick of the whole band.
+
+``BandedSplitReducedBasis`` builds one such basis per frequency band (what the ROM stage uses):
+every cost of a greedy step grows with the basis size, and one basis over 0.05–5000 Hz grew to
+~790 columns.
 """
 from __future__ import annotations
 
