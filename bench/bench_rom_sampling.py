@@ -59,7 +59,7 @@ def main(argv=None) -> int:
     workers = args.workers or cfg.solver.workers or default_workers()
     print(f"preset {args.preset}, grip {args.grip:g} N: split finger {split.model.n_dof} DOF, "
           f"model {time.perf_counter() - t0:.1f} s, {workers} workers; load {load()}", flush=True)
-    roms, rows = {}, []
+    roms = {}
     for method in args.methods:
         t = time.perf_counter()
         l0 = load()
