@@ -121,10 +121,11 @@ class SolverConfig:
     # (fe_core.reduced_basis) certified to rb_tolerance = estimated max |ΔT| / peak T
     method: Literal["direct", "reduced_basis"] = "reduced_basis"
     rb_tolerance: float = 5e-4
-    # where the ROM's samples come from: "reduced_basis" (per-band reduced bases of the
-    # split finger, 8 fresh direct validation solves per round) or "direct" (84 initial + 24
-    # validation solves per level, kept for checks); bench/bench_rom_sampling.py
-    rom_sampling: Literal["direct", "reduced_basis"] = "reduced_basis"
+    # where the ROM's samples come from: "direct" (84 initial + 24 validation solves per level)
+    # or "reduced_basis" (per-band reduced bases of the split finger, 8 fresh direct validation
+    # solves per round); direct by default: the reduced bases' advantage was measured only on
+    # a loaded machine (default.toml, bench/bench_rom_sampling.py)
+    rom_sampling: Literal["direct", "reduced_basis"] = "direct"
 
 
 @dataclass(frozen=True)

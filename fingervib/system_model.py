@@ -151,8 +151,8 @@ def finger_sampler(split, backend: str = "auto",
 #: factorisations, were the cost (coarse 30 N: 284 of 323 s, loaded). Per band (these
 #: settings, coarse 30 N, load 7–10, serial): 18 factorisations, bases of 141 / 238 / 288 /
 #: 240 columns, the ROM within 0.43 / 0.16 % of peak (10–1000 Hz / 1–5 kHz) of 12 fresh direct
-#: solves, as the direct-sampled ROM (0.42 / 0.16 %); default 30 N (initial points over two
-#: workers): 15 factorisations, 813 columns in all, the ROM stage 512 s against 1187 s with
+#: solves, as the direct-sampled ROM (0.42 / 0.16 %; at load 2–3.6 184 s against 76 s direct);
+#: default 30 N (initial points over two workers, load 7–10): 15 factorisations, 813 columns in all, the ROM stage 512 s against 1187 s with
 #: 108 direct solves, both within 0.19–0.20 / 0.05 % of 12 fresh direct solves;
 #: bench/bench_rom_sampling.py.
 ROM_RB_BANDS = {"edges_hz": (0.05, 10.0, 300.0, 1500.0, 5000.0), "first_band": 1,

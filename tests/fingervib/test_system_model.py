@@ -115,11 +115,12 @@ def test_rom_key_holds_the_sampling_method_and_tolerance():
 
 
 @pytest.fixture(scope="module")
-def fe_direct(fe, tmp_path_factory):
-    """The same linear coarse finger's ROM with ``[solver] rom_sampling = "direct"``."""
+def fe_rb(fe, tmp_path_factory):
+    """The same linear coarse finger's ROM with ``[solver] rom_sampling = "reduced_basis"``."""
     import dataclasses
     cfg, mesh, mono, _ = fe
-    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver, rom_sampling="direct"))
+    cfg = dataclasses.replace(cfg, solver=dataclasses.replace(cfg.solver,
+                                                              rom_sampling="reduced_basis"))
     cache = StageCache(tmp_path_factory.getbasetemp() / "fingervib-system-cache")
     factory = lambda: st_mesh.linear_model_stage(cfg, mesh, "coarse")  # noqa: E731
     rom = st_rom.rom_stage(cfg, "coarse", GRIP, cache, factory, recipe=mesh.content_hash())
@@ -144,10 +145,10 @@ def _error_pct_on_fresh_direct_solves(cfg, mono, rom, f):
 
 
 @pytest.mark.slow
-def test_rom_from_direct_samples_meets_targets_on_fresh_direct_solves(fe_direct):
-    """``rom_sampling = "direct"`` (kept for checks): 108 direct solves, and the ROM meets its
+def test_rom_from_direct_samples_meets_targets_on_fresh_direct_solves(fe):
+    """The default ``rom_sampling = "direct"``: 108 direct solves, and the ROM meets its
     targets (BANDS: 1 % / 3 % of peak) at frequencies the fit and its validation never used."""
-    cfg, _, mono, rom = fe_direct
+    cfg, _, mono, rom = fe
     assert rom.meta["sampling"]["method"] == "direct"
     assert rom.meta["n_direct_solves"] == rom.n_solves >= 100
     f = np.array([41.3, 133.0, 388.0, 871.0, 2222.0, 4321.0])
@@ -157,12 +158,11 @@ def test_rom_from_direct_samples_meets_targets_on_fresh_direct_solves(fe_direct)
 
 
 @pytest.mark.slow
-def test_rom_from_reduced_basis_samples_meets_targets_on_fresh_direct_solves(fe):
-    """The default ``rom_sampling = "reduced_basis"`` samples the split finger's per-band
-    reduced bases: a handful of direct solves (DC and the validation rounds), and the ROM
+def test_rom_from_reduced_basis_samples_meets_targets_on_fresh_direct_solves(fe_rb):
+    """``rom_sampling = "reduced_basis"`` samples the split finger's per-band reduced bases: a handful of direct solves (DC and the validation rounds), and the ROM
     meets its targets against direct solves at frequencies neither the fit, its hold-outs nor
     its validation used."""
-    cfg, _, mono, rom = fe
+    cfg, _, mono, rom = fe_rb
     smp = rom.meta["sampling"]
     assert smp["method"] == "reduced_basis"
     assert smp["n_direct_solves"] <= 1 + sm.N_VALIDATION["reduced_basis"] * rom.meta["validation_rounds"]
