@@ -123,8 +123,9 @@ class SolverConfig:
     method: Literal["direct", "reduced_basis"] = "reduced_basis"
     rb_tolerance: float = 5e-4
     # where the ROM's samples come from: "direct" (84 initial + 24 validation solves per level)
-    # or "reduced_basis" (a reduced basis of the split finger, 8 direct validation solves);
-    # direct by default: on the coarse preset the reduced basis of six inputs took 2x as long
+    # or "reduced_basis" (per-band reduced bases of the split finger, 8 fresh direct validation
+    # solves per round); direct by default: the reduced bases' advantage was measured only on
+    # a loaded machine (default.toml, bench/bench_rom_sampling.py)
     rom_sampling: Literal["direct", "reduced_basis"] = "direct"
 
 
