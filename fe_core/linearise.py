@@ -31,8 +31,9 @@ Stiffness (total Lagrangian, tangent at the deformed base state u*):
   ``contact_nodes='tied'`` instead ties the mesh's 'contact' set exactly as
   ``fe_core.model`` does (the zero-preload check). Under the preloaded contact forces the
   covering, bonded to the handle and nearly incompressible, compresses ~4× less than this
-  Winkler law says (``bench/bench_covering_layer.py``); ``covering='bonded_layer'`` is an
-  experimental replacement by the layer itself (``linearise``'s docstring: not yet right).
+  Winkler law says (``bench/bench_covering_layer.py``); ``covering='bonded_layer'`` puts the
+  layer itself in instead (``linearise``'s docstring: what it changes and why it is not yet
+  the pipeline's choice).
 - palm mass, its ground and handle links and the joint spring-dashpots: ``fe_core.model``.
 
 Damping: the covering's Rayleigh constants on the contact springs' relative motion,
@@ -263,16 +264,16 @@ def linearise(state: PreloadState, mesh, materials: Mapping,
     'tied' — the mesh's 'contact' set tied as in ``fe_core.model`` (t_N from the state where
     the node is a candidate, else 0).
     covering: 'winkler' — each contact node on its own spring k_n n nᵀ + k_t (I − n nᵀ) (the
-    preload's penalty law; what the pipeline uses); 'bonded_layer' — EXPERIMENTAL, not for
-    results: the nodes on the covering as the nearly incompressible layer bonded to the
-    handle (``fe_core.covering_layer.bonded_layer_stiffness`` couples every pair of contact
-    nodes through it), shear modulus μ_c of ``contact``, bulk modulus ``covering_bulk_Pa``
-    (2/D1 of Table 1's covering when ``materials`` has it). Measured on the coarse 30 N state
-    (``bench/bench_covering_layer.py --effect``) its peak T are 13 / 24 / 70 (distal / middle /
-    proximal) against 2.5 / 3.9 / 2.6 with the springs — far beyond what a stiffer covering
-    explains; the suspect is the inverse of the bump-averaged compliance (bumps twice the
-    nodes' tributary radius overlap, so G is near singular and G⁻¹ over-stiffens short-wave
-    patterns), not yet resolved.
+    preload's penalty law; what the pipeline uses); 'bonded_layer' — the nodes on the
+    covering as the nearly incompressible layer bonded to the handle
+    (``fe_core.covering_layer.bonded_layer_stiffness`` couples every pair of contact nodes
+    through it), shear modulus μ_c of ``contact``, bulk modulus ``covering_bulk_Pa`` (2/D1 of
+    Table 1's covering when ``materials`` has it). Not yet a configuration choice: it costs a
+    layer factorisation and 3 back-substitutions per contact node (136–174 s on the coarse
+    30 N state, against 5 s for the springs), and how far its result depends on the load
+    bumps' width is not measured. Measured there (``bench/bench_covering_layer.py --effect``):
+    distal resonance +14 %, middle −27 % (its peak changes mode), peak T −1 / +13 / +5 %
+    against the springs.
     """
     t0 = time.perf_counter()
     if state.mesh_hash and hasattr(mesh, "content_hash") and mesh.content_hash() != state.mesh_hash:

@@ -56,7 +56,8 @@ a layer with free lateral faces does; under the contact forces of the coarse 30 
 compresses 0.13 mm at most (9 % of t, inside the linear range), against the Winkler law's
 0.41 mm, i.e. a uniform Winkler modulus ~11 μ_c instead of 3 μ_c. The preload keeps the
 Winkler law: re-solved at 10.7 μ_c the state has the same strain to 0.03 % and moment scale
-to 0.2 % (same bench), but the vibration model's resonances and peak T move 4–7 %.
+to 0.2 % (same bench), but the vibration model's resonances and peak T move 4–7 % (and
+more with the layer itself in the vibration model, ``fe_core.linearise``).
 
 Load control: the mean flexion, not the moment
 ----------------------------------------------
