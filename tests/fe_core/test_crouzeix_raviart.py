@@ -140,10 +140,10 @@ def test_ccr_face_coupling_moves_the_face_rigidly():
     u = T @ np.concatenate([np.zeros(free.size), g])
     from skfem import FacetBasis
     fbas = FacetBasis(sm, ElementVector(ElementTetCCR()), facets=on_face, intorder=4)
-    x = np.asarray(fbas.global_coordinates().value)          # (3, F, Q)
+    x = np.asarray(fbas.global_coordinates())          # (3, F, Q)
     rigid = g[:3][:, None, None] + np.cross(g[3:], (x - ref[:, None, None]).T.reshape(-1, 3)
                                             ).reshape(x.shape[2], x.shape[1], 3).T
-    val = np.asarray(fbas.interpolate(u).value)
+    val = np.asarray(fbas.interpolate(u))
     assert np.abs(val - rigid).max() <= 1e-12 * np.abs(rigid).max()
 
 
