@@ -56,32 +56,29 @@ def contact_tractions(mesh, state):
 
 def layer_compression(mesh, state, mu, bulk, h_m, n_through, load="kernel"):
     from scipy.interpolate import LinearNDInterpolator
-    from fe_core.covering_layer import cylinder_layer_mesh, layer_displacement
+    from fe_core.covering_layer import (bump_radius_m, cosine_bump, layer_displacement,
+                                        layer_faces, sector_around)
     x, A, tN, fT, seg = contact_tractions(mesh, state)
     R_h, t = mesh.handle_radius_m, mesh.covering_thickness_m
     R = R_h + t
     th = np.arctan2(x[:, 1], x[:, 0])
     on = tN > 0
     ts = np.column_stack([th * R, x[:, 2]])            # arc length and z on the outer face
-    margin = 6 * t
-    th_rng = (th.min() - margin / R, th.max() + margin / R)
-    z_rng = (x[:, 2].min() - margin, x[:, 2].max() + margin)
-    lm = cylinder_layer_mesh(th_rng, z_rng, R_h, t, h_m, n_through)
+    lm = sector_around(th, x[:, 2], R_h, t, 6 * t, h_m, n_through)
     normal = np.column_stack([np.cos(th), np.sin(th), np.zeros_like(th)])
     force = -(tN[:, None] * normal + fT)[on]           # the finger's push on the covering (N)
     if load == "kernel":
-        # each node's force spread by a cosine bump of radius ρ = 2 √(A/π) (twice its
-        # equal-area disc) on the outer face: exact resultant, smooth at the layer's scale
-        rho = 2.0 * np.sqrt(A[on] / np.pi)
-        norm = np.pi * rho ** 2 * (0.5 - 2.0 / np.pi ** 2)      # ∫ (1 + cos(π r/ρ))/2 dA
+        # each node's force spread by the cosine bump of bonded_layer_stiffness on the outer
+        # face: exact resultant, smooth at the layer's scale
+        rho = bump_radius_m(A[on])
+        norm = np.pi * rho ** 2 * (0.5 - 2.0 / np.pi ** 2)      # ∫ cosine_bump dA
         centres = ts[on]
 
         def field(q):                                  # q (n, 2) → (n, 3) traction (Pa)
             out = np.zeros((len(q), 3))
             for lo in range(0, len(q), 4096):
                 d = np.linalg.norm(q[lo:lo + 4096, None, :] - centres[None], axis=2)
-                phi = np.where(d < rho, 0.5 * (1.0 + np.cos(np.pi * d / rho)), 0.0) / norm
-                out[lo:lo + 4096] = phi @ force
+                out[lo:lo + 4096] = (cosine_bump(d, rho) / norm) @ force
             return out
     elif load == "interpolate":
         # nodal pressure t_N/A and friction f_T/A interpolated linearly over (s, z)
@@ -104,8 +101,7 @@ def layer_compression(mesh, state, mu, bulk, h_m, n_through, load="kernel"):
 
     # the applied pressure's resultant (quadrature) against the nodes' Σ t_N (rescaled to it)
     from skfem import ElementTetP1, FacetBasis, Functional
-    tol = 0.05 * t                     # facet midpoints sit ~h²/8R inside the curved faces
-    on_top = lambda X: np.hypot(X[0], X[1]) > R - tol              # noqa: E731
+    bonded, on_top = layer_faces(R_h, t, n_through)
     top = lm.facets_satisfying(on_top, boundaries_only=True)
     fb = FacetBasis(lm, ElementTetP1(), facets=top, intorder=6)
     total = Functional(lambda w: -(traction(w.x) * w.n).sum(axis=0)).assemble(fb)
@@ -116,7 +112,7 @@ def layer_compression(mesh, state, mu, bulk, h_m, n_through, load="kernel"):
     t0 = time.perf_counter()
     u = layer_displacement(
         lm, mu, bulk, traction=lambda X: traction(X) / ratio,
-        bonded=lambda X: np.hypot(X[0], X[1]) < R_h + tol, loaded=on_top, probe_points_m=probe)
+        bonded=bonded, loaded=on_top, probe_points_m=probe)
     solve_s = time.perf_counter() - t0
     n_out = np.column_stack([np.cos(th[on]), np.sin(th[on]), np.zeros(on.sum())])
     w = -(u * n_out).sum(axis=1)

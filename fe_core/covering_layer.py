@@ -29,8 +29,8 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["cylinder_layer_mesh", "box_layer_mesh", "layer_displacement",
-           "bonded_layer_stiffness", "bump_radius_m"]
+__all__ = ["cylinder_layer_mesh", "box_layer_mesh", "sector_around", "layer_faces",
+           "layer_displacement", "bonded_layer_stiffness", "bump_radius_m", "cosine_bump"]
 
 
 def _tensor_tets(a: np.ndarray, b: np.ndarray, c: np.ndarray):
@@ -136,6 +136,34 @@ def layer_displacement(mesh, mu_Pa: float, bulk_Pa: float,
     return np.asarray(P @ x[:bu.N]).reshape(3, -1).T
 
 
+def cosine_bump(distance_m: np.ndarray, radius_m) -> np.ndarray:
+    """(1 + cos(π d/ρ))/2 inside d < ρ, 0 outside: the shape a contact node's force is spread
+    by over the covering (unnormalised; ∫ over the plane = π ρ² (1/2 − 2/π²))."""
+    d = np.asarray(distance_m, dtype=float)
+    return np.where(d < radius_m, 0.5 * (1.0 + np.cos(np.pi * np.minimum(d, radius_m)
+                                                      / radius_m)), 0.0)
+
+
+def layer_faces(handle_radius_m: float, thickness_m: float, n_through: int):
+    """(bonded, outer) facet selectors of a ``cylinder_layer_mesh``: a facet's midpoint lies
+    ~h²/8R inside a curved face, and the nearest interior facet's a third of an element layer
+    from it, so each face is taken within 0.15 t / n_through."""
+    tol = 0.15 * thickness_m / n_through
+    outer = handle_radius_m + thickness_m - tol
+    return (lambda X: np.hypot(X[0], X[1]) < handle_radius_m + tol,
+            lambda X: np.hypot(X[0], X[1]) > outer)
+
+
+def sector_around(theta_rad: np.ndarray, z_m: np.ndarray, handle_radius_m: float,
+                  thickness_m: float, margin_m: float, h_m: float, n_through: int):
+    """``cylinder_layer_mesh`` over the points' θ and z ranges, ``margin_m`` beyond them on the
+    outer face."""
+    R = handle_radius_m + thickness_m
+    return cylinder_layer_mesh((theta_rad.min() - margin_m / R, theta_rad.max() + margin_m / R),
+                               (z_m.min() - margin_m, z_m.max() + margin_m),
+                               handle_radius_m, thickness_m, h_m, n_through)
+
+
 def bump_radius_m(area_m2: np.ndarray) -> np.ndarray:
     """Radius ρ of the cosine bump (1 + cos(π r/ρ))/2 that spreads a contact node's force over
     the covering: twice the radius of the node's equal-area disc, so that neighbouring bumps
@@ -170,14 +198,10 @@ def bonded_layer_stiffness(points_m: np.ndarray, areas_m2: np.ndarray, handle_ra
         raise ValueError("the nodes span more than half the handle: unsupported sector")
     rho = bump_radius_m(A)
     margin = max(margin_thicknesses * thickness_m, rho.max() + thickness_m)   # bumps inside
-    mesh = cylinder_layer_mesh((th.min() - margin / R, th.max() + margin / R),
-                               (pts[:, 2].min() - margin, pts[:, 2].max() + margin),
-                               handle_radius_m, thickness_m, h_m, n_through)
+    mesh = sector_around(th, pts[:, 2], handle_radius_m, thickness_m, margin, h_m, n_through)
     K, bu, bp = _layer_system(mesh, mu_Pa, bulk_Pa)
-    # face selection: facet midpoints lie ~h²/8R inside the curved faces, and the nearest
-    # interior facet's midpoint a third of an element layer below them
-    tol = 0.15 * thickness_m / n_through
-    top = mesh.facets_satisfying(lambda X: np.hypot(X[0], X[1]) > R - tol, boundaries_only=True)
+    bonded, outer = layer_faces(handle_radius_m, thickness_m, n_through)
+    top = mesh.facets_satisfying(outer, boundaries_only=True)
     fs = FacetBasis(mesh, ElementTetP2(), facets=top, intorder=6)
     # scalar P2 DOF → the vector basis' DOF of component c (nodal first, then edges)
     vec = np.concatenate([np.asarray(bu.nodal_dofs), np.asarray(bu.edge_dofs)], axis=1)
@@ -194,7 +218,7 @@ def bonded_layer_stiffness(points_m: np.ndarray, areas_m2: np.ndarray, handle_ra
         near = np.flatnonzero(d < rho[j])
         rows.append(near)
         cols.append(np.full(near.size, j))
-        vals.append(0.5 * (1.0 + np.cos(np.pi * d[near] / rho[j])))
+        vals.append(cosine_bump(d[near], rho[j]))
     Phi = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
                         shape=(len(q), len(pts)))
     Phi = Phi.multiply(dx[:, None]).tocsr()
@@ -216,7 +240,7 @@ def bonded_layer_stiffness(points_m: np.ndarray, areas_m2: np.ndarray, handle_ra
         Lv.append(L_scalar.data)
     L = sp.csr_matrix((np.concatenate(Lv), (np.concatenate(Lr), np.concatenate(Lc))),
                       shape=(n_all, 3 * len(pts)))
-    D = _fixed_dofs(mesh, bu, lambda X: np.hypot(X[0], X[1]) < handle_radius_m + tol)
+    D = _fixed_dofs(mesh, bu, bonded)
     free = np.setdiff1d(np.arange(n_all), D)
     Kff = K[free][:, free].tocsr()
     Lf = L[free].toarray()
